@@ -270,9 +270,8 @@ class Controller:
                 nxt = t0 + k * self.period
                 prev_overran = end > nxt
                 if prev_overran:
-                    st.overruns += 1
                     gone = deadlines_to_skip(end - nxt, self.period, s.late_start_fraction)
-                    st.missed += gone
+                    st.overrun(start, end, start - deadline, gone)
                     k += gone
                 if all(r.state == CtrlState.TORQUE_OFF for r in self.robots):
                     break

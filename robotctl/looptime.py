@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+from collections import deque
 
 import numpy as np
 
@@ -59,10 +60,13 @@ class Ring:
 
 
 class LoopStats:
-    """Cycle time, start-to-start period and start lateness of the last ~17 minutes."""
+    """Cycle time, start-to-start period and start lateness of the last ~17 minutes, and
+    the last `events` overruns one by one (when, how long, which sections, what was missed)
+    so that a missed deadline can be set against what else happened on the machine then."""
 
-    def __init__(self, period: float, size: int = 1 << 17):
+    def __init__(self, period: float, size: int = 1 << 17, events: int = 1000):
         self.period = period
+        self.overrun_events: deque[dict] = deque(maxlen=events)
         self.cycle = Ring(size)  # work time of a cycle (all robots), s
         self.periods = Ring(size)  # start-to-start, s
         self.late = Ring(size)  # start minus deadline, s
@@ -78,6 +82,28 @@ class LoopStats:
         if r is None:
             r = self.sections[name] = Ring(len(self.cycle.buf))
         r.add(seconds)
+
+    def overrun(self, start: float, end: float, late: float, missed: int) -> None:
+        """Count an overrun of the cycle that started at `start` (`late` s after its
+        deadline) and ended at `end`, skipping `missed` deadlines. Overruns are rare, so
+        building the event here costs the normal cycle nothing; sections are the ones
+        written in every cycle so far, whose newest sample is then this cycle's."""
+        self.overruns += 1
+        self.missed += missed
+        secs = {
+            k: float(r.buf[(r.n - 1) % len(r.buf)])
+            for k, r in self.sections.items()
+            if r.n == self.cycles
+        }
+        self.overrun_events.append(
+            {
+                "start": start,
+                "cycle_s": end - start,
+                "late_s": late,
+                "missed": missed,
+                "sections_s": secs,
+            }
+        )
 
     def summary(self) -> dict:
         def pct(r: Ring) -> dict:
@@ -105,6 +131,9 @@ class LoopStats:
             "jitter_p99_ms": float(np.percentile(jit, 99) * 1e3) if len(jit) else 0.0,
             "jitter_max_ms": float(jit.max() * 1e3) if len(jit) else 0.0,
             "sections": {k: pct(r) for k, r in self.sections.items()},
+            # the newest overruns, oldest first: start (monotonic s), cycle_s, late_s,
+            # missed (deadlines skipped after it), sections_s
+            "overrun_events": list(self.overrun_events),
         }
 
 
