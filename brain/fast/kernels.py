@@ -126,158 +126,182 @@ def unfuse_grad(dM, dc, dWz, lay, glob, G):
 
 @njit(**_JIT)
 def forward(MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, eps,
-            X_tgt, rec_w, d_init, h_init, Ds, Hs, Zs, MQ, SQ, MP, RHO, Xp, y, klq, tmp, ibuf,
+            X_tgt, rec_w, d_init, h_init, Ds, Hs, Zs, MQ, SQ, MP, RHO, Xp, Y, klq, tmp, ibuf,
             fbuf):  # fmt: skip
-    """Posterior pass over all sequences b and steps t. Returns the reconstruction term and
-    adds each latent's weighted KL (summed over b, t) into klq (Z,): F = rec + sum(klq).
+    """Posterior pass over steps t, all sequences b of a step together. Returns the
+    reconstruction term and adds each latent's weighted KL (summed over b, t) into klq (Z,):
+    F = rec + sum(klq).
 
-    Stores for the backward pass (b, t indexed): Ds/Hs (B, T, Kp) d and h (padding 0);
-    Zs, MQ, SQ, MP, RHO (B, T, Z) latent, posterior mean/sigma, prior mean, exp(-2 log
-    sigma^p); Xp (B, T, n_x) outputs. d_init, h_init (B, Kp). Scratch: y (Rp,), tmp (Kp,),
-    ibuf (Kp,) int64 and fbuf = ibuf.view(float64) for the vector math.
+    Stores for the backward pass, time-major (t, b indexed): Ds/Hs (T, B, Kp) d and h
+    (padding 0); Zs, MQ, SQ, MP, RHO (T, B, Z) latent, posterior mean/sigma, prior mean,
+    exp(-2 log sigma^p); Xp (T, B, n_x) outputs. d_init, h_init (B, Kp). Scratch: Y (B, Rp),
+    tmp (>= B max(Kp, 2Z)), ibuf (same) int64 and fbuf = ibuf.view(float64) for the vector
+    math.
+
+    Why time-major with the sequences inside: each 4-column slice of MT is then used by all
+    B sequences while it is in L1 (MT does not fit there), and the tanh/exp calls run over
+    B x 70 and B x 14 values at once instead of B times over short vectors: 1.5x faster for
+    a training batch; a window (B = 1) runs the same loops as one sequence.
     """
     B, T = A_mu.shape[0], A_mu.shape[1]
     D, Z, nx = glob[G_DTOT], glob[G_ZTOT], glob[G_NX]
-    Rp = MT.shape[1]
+    Kp, Rp = MT.shape[0], MT.shape[1]
     kq = (D + 3) // 4 * 4  # <= Kp; the padding of MT and of the states is zero
     ro = D + 2 * Z
+    Z2 = 2 * Z
     rec = 0.0
-    lat_in, lat_out, lat_tmp = np.empty((2, 2 * Z)), np.empty((2, 2 * Z)), np.empty(2 * Z)
-    lat_i = np.empty(2 * Z, dtype=np.int64)
-    lat_f = lat_i.view(np.float64)
-    for b in range(B):
-        for t in range(T + 1):
-            dprev = d_init[b] if t == 0 else Ds[b, t - 1]
+    lat_in, lat_out = np.empty((2, B * Z2)), np.empty((2, B * Z2))
+    for t in range(T + 1):
+        dprev = d_init if t == 0 else Ds[t - 1]
+        for b in range(B):
             for r in range(Rp):
-                y[r] = c[r]
-            for k in range(0, kq, 4):  # 4 columns per pass: 4 FMAs per load/store of y
-                x0, x1, x2, x3 = dprev[k], dprev[k + 1], dprev[k + 2], dprev[k + 3]
+                Y[b, r] = c[r]
+        for k in range(0, kq, 4):  # 4 columns per pass: 4 FMAs per load/store of y
+            for b in range(B):
+                yb = Y[b]
+                x0, x1, x2, x3 = dprev[b, k], dprev[b, k + 1], dprev[b, k + 2], dprev[b, k + 3]
                 for r in range(Rp):
-                    y[r] += (
+                    yb[r] += (
                         x0 * MT[k, r] + x1 * MT[k + 1, r] + x2 * MT[k + 2, r] + x3 * MT[k + 3, r]
                     )
-            if t > 0:
+        if t > 0:
+            for b in range(B):
                 for k in range(nx):
-                    x = y[ro + k]
-                    Xp[b, t - 1, k] = x
+                    x = Y[b, ro + k]
+                    Xp[t - 1, b, k] = x
                     e = x - X_tgt[b, t - 1, k]
                     rec += rec_w[b, t - 1, k] * e * e
-            if t == T:
-                break
-            # latents of every layer at once (vector math over the Z units)
-            mq, sq, mp, rho = MQ[b, t], SQ[b, t], MP[b, t], RHO[b, t]
-            if prior_first and t == 0:
-                for q in range(Z):  # a sequence's t = 1: prior N(0, I)
-                    y[D + q] = 0.0
-                    y[D + Z + q] = 0.0
-            # one vtanh over [prior mean pre-activation | A_mu], one vexp over
-            # [-2 log sigma^p | A_ls]: two vector calls instead of four short ones
+        if t == T:
+            break
+        # latents of every layer and sequence at once: one vtanh over [prior mean
+        # pre-activation | A_mu] and one vexp over [-2 log sigma^p | A_ls] per sequence
+        first = prior_first and t == 0
+        for b in range(B):
+            o = b * Z2
             for q in range(Z):
-                lat_in[0, q] = y[D + q]
-                lat_in[0, Z + q] = A_mu[b, t, q]
-                lat_in[1, q] = -2.0 * y[D + Z + q]
-                lat_in[1, Z + q] = A_ls[b, t, q]
-            vtanh(lat_in[0], 2 * Z, lat_out[0], lat_tmp, lat_i, lat_f)
-            vexp(lat_in[1], 2 * Z, lat_out[1], lat_i, lat_f)
+                if first:  # a sequence's t = 1: prior N(0, I)
+                    Y[b, D + q] = 0.0
+                    Y[b, D + Z + q] = 0.0
+                lat_in[0, o + q] = Y[b, D + q]
+                lat_in[0, o + Z + q] = A_mu[b, t, q]
+                lat_in[1, o + q] = -2.0 * Y[b, D + Z + q]
+                lat_in[1, o + Z + q] = A_ls[b, t, q]
+        vtanh(lat_in[0], B * Z2, lat_out[0], tmp, ibuf, fbuf)
+        vexp(lat_in[1], B * Z2, lat_out[1], ibuf, fbuf)
+        kt = kw_first if t == 0 else kw
+        for b in range(B):
+            o = b * Z2
+            yb = Y[b]
+            mq, sq, mp, rho = MQ[t, b], SQ[t, b], MP[t, b], RHO[t, b]
             for q in range(Z):
-                mp[q] = lat_out[0, q]
-                mq[q] = lat_out[0, Z + q]
-                rho[q] = lat_out[1, q]
-                sq[q] = lat_out[1, Z + q]
+                mp[q] = lat_out[0, o + q]
+                mq[q] = lat_out[0, o + Z + q]
+                rho[q] = lat_out[1, o + q]
+                sq[q] = lat_out[1, o + Z + q]
             for q in range(Z):
-                s, lp = A_ls[b, t, q], y[D + Z + q]
+                s, lp = A_ls[b, t, q], yb[D + Z + q]
                 zq = mq[q] + sq[q] * eps[b, t, q]
-                Zs[b, t, q] = zq
+                Zs[t, b, q] = zq
                 diff = mq[q] - mp[q]
                 klv = lp - s + 0.5 * (sq[q] * sq[q] + diff * diff) * rho[q] - 0.5
-                klq[q] += (kw_first[q] if t == 0 else kw[q]) * klv
+                klq[q] += kt[q] * klv
                 for i in range(zrows[q, 0], zrows[q, 1]):
-                    y[i] += zq * Wz[q, i]
-            hprev = h_init[b] if t == 0 else Hs[b, t - 1]
-            hcur, dcur = Hs[b, t], Ds[b, t]
+                    yb[i] += zq * Wz[q, i]
+            hprev = h_init[b] if t == 0 else Hs[t - 1, b]
+            hcur = Hs[t, b]
             for i in range(D):
-                hcur[i] = (1.0 - tiu[i]) * hprev[i] + tiu[i] * y[i]
-            vtanh(hcur, D, dcur, tmp, ibuf, fbuf)
+                hcur[i] = (1.0 - tiu[i]) * hprev[i] + tiu[i] * yb[i]
+        # d = tanh(h) of the whole (B, Kp) block: the padding of h is 0 and stays 0
+        vtanh(Hs[t].reshape(B * Kp), B * Kp, Ds[t].reshape(B * Kp), tmp, ibuf, fbuf)
     return rec
 
 
 @njit(**_JIT)
 def backward(M, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, rec_w,
-             d_init, Ds, Zs, MQ, SQ, MP, RHO, Xp, dM, dc, dWz, gA_mu, gA_ls, g, gd,
+             d_init, Ds, Zs, MQ, SQ, MP, RHO, Xp, dM, dc, dWz, gA_mu, gA_ls, G, GD,
              carry):  # fmt: skip
-    """BPTT through the pass `forward` stored. Writes gA_mu/gA_ls (B, T, Z) and adds the
-    fused weight gradients into dM (Rp, Kp), dc (Rp,), dWz (Z, Kp) (caller zeroes them);
-    empty dM (0 rows) skips every weight gradient (frozen weights, inference).
-    g (Rp,), gd, carry (Kp,) are scratch: nothing is allocated here."""
+    """BPTT through the pass `forward` stored (time-major stores, as there). Writes gA_mu,
+    gA_ls (B, T, Z) and adds the fused weight gradients into dM (Rp, Kp), dc (Rp,), dWz
+    (Z, Kp) (caller zeroes them); empty dM (0 rows) skips every weight gradient (frozen
+    weights, inference). G (B, Rp), GD, carry (B, Kp) are scratch: nothing is allocated.
+    All B sequences go back through a step together, as in forward: each 4-row slice of M
+    serves every sequence from L1, and dM += G_t^T S_t is a rank-B update per step applied
+    4 sequences at a time (4 FMAs per load/store of dM)."""
     B, T = A_mu.shape[0], A_mu.shape[1]
     D, Z, nx = glob[G_DTOT], glob[G_ZTOT], glob[G_NX]
-    Rp, Kp = M.shape[0], M.shape[1]
+    Kp = M.shape[1]
     want_w = dM.shape[0] > 0  # a runtime flag, not a literal: one compiled specialisation
     ro = D + 2 * Z
-    rq = (ro + nx + 3) // 4 * 4  # <= Rp; padding rows of g stay zero
-    # dM += g S^T is applied 4 steps at a time (rank-4 update): 4 FMAs per load/store of dM
-    Gb, Sb, nb = np.zeros((4, Rp)), np.zeros((4, Kp)), 0
+    rq = (ro + nx + 3) // 4 * 4  # <= Rp; padding rows of G stay zero
+    carry[:] = 0.0
+    G[:] = 0.0
     for b in range(B):
-        carry[:] = 0.0
-        g[:] = 0.0
         for k in range(nx):
-            g[ro + k] = 2.0 * rec_w[b, T - 1, k] * (Xp[b, T - 1, k] - X_tgt[b, T - 1, k])
-        for t in range(T - 1, -2, -1):
-            dt = d_init[b] if t < 0 else Ds[b, t]
-            if want_w:
-                for r in range(Rp):
-                    dc[r] += g[r]
-                    Gb[nb, r] = g[r]
-                for k in range(Kp):
-                    Sb[nb, k] = dt[k]
-                nb += 1
-                if nb == 4 or t < 0:
-                    for j in range(nb, 4):
-                        Gb[j, :] = 0.0  # (stale Sb rows are finite: they meet zeros)
-                    for r in range(Rp):
-                        g0, g1, g2, g3 = Gb[0, r], Gb[1, r], Gb[2, r], Gb[3, r]
-                        for k in range(Kp):
-                            dM[r, k] += (
-                                g0 * Sb[0, k] + g1 * Sb[1, k] + g2 * Sb[2, k] + g3 * Sb[3, k]
-                            )
-                    nb = 0
-            if t < 0:
-                break
-            gd[:] = 0.0
-            for r in range(0, rq, 4):  # 4 rows per pass, as in forward
-                g0, g1, g2, g3 = g[r], g[r + 1], g[r + 2], g[r + 3]
+            G[b, ro + k] = 2.0 * rec_w[b, T - 1, k] * (Xp[T - 1, b, k] - X_tgt[b, T - 1, k])
+    for t in range(T - 1, -2, -1):
+        dt = d_init if t < 0 else Ds[t]
+        if want_w:
+            for b in range(B):
+                for r in range(rq):
+                    dc[r] += G[b, r]
+            b0 = 0
+            while b0 + 4 <= B:
+                for r in range(rq):
+                    g0, g1, g2, g3 = G[b0, r], G[b0 + 1, r], G[b0 + 2, r], G[b0 + 3, r]
+                    s0, s1, s2, s3 = dt[b0], dt[b0 + 1], dt[b0 + 2], dt[b0 + 3]
+                    dr = dM[r]
+                    for k in range(Kp):
+                        dr[k] += g0 * s0[k] + g1 * s1[k] + g2 * s2[k] + g3 * s3[k]
+                b0 += 4
+            for b in range(b0, B):  # the last B mod 4 sequences, one at a time
+                sb = dt[b]
+                for r in range(rq):
+                    gr = G[b, r]
+                    dr = dM[r]
+                    for k in range(Kp):
+                        dr[k] += gr * sb[k]
+        if t < 0:
+            break
+        GD[:] = 0.0
+        for r in range(0, rq, 4):  # 4 rows per pass, as in forward
+            for b in range(B):
+                g0, g1, g2, g3 = G[b, r], G[b, r + 1], G[b, r + 2], G[b, r + 3]
                 if g0 == 0.0 and g1 == 0.0 and g2 == 0.0 and g3 == 0.0:
                     continue  # e.g. unobserved output dims
+                gdb = GD[b]
                 for k in range(Kp):
-                    gd[k] += g0 * M[r, k] + g1 * M[r + 1, k] + g2 * M[r + 2, k] + g3 * M[r + 3, k]
+                    gdb[k] += g0 * M[r, k] + g1 * M[r + 1, k] + g2 * M[r + 2, k] + g3 * M[r + 3, k]
+        fixed = prior_first and t == 0
+        kt = kw_first if t == 0 else kw
+        for b in range(B):
+            gb, gdb, cb, db = G[b], GD[b], carry[b], dt[b]
             for i in range(D):
-                x = dt[i]
-                gh = gd[i] * (1.0 - x * x) + carry[i]
-                carry[i] = (1.0 - tiu[i]) * gh
-                g[i] = tiu[i] * gh
-            fixed = prior_first and t == 0
+                x = db[i]
+                gh = gdb[i] * (1.0 - x * x) + cb[i]
+                cb[i] = (1.0 - tiu[i]) * gh
+                gb[i] = tiu[i] * gh
             for q in range(Z):
-                zq = Zs[b, t, q]
+                zq = Zs[t, b, q]
                 gz = 0.0
                 for i in range(zrows[q, 0], zrows[q, 1]):
-                    gz += g[i] * Wz[q, i]
+                    gz += gb[i] * Wz[q, i]
                     if want_w:
-                        dWz[q, i] += g[i] * zq
-                k_ = kw_first[q] if t == 0 else kw[q]
-                mq, sq, mp, rho = MQ[b, t, q], SQ[b, t, q], MP[b, t, q], RHO[b, t, q]
+                        dWz[q, i] += gb[i] * zq
+                k_ = kt[q]
+                mq, sq, mp, rho = MQ[t, b, q], SQ[t, b, q], MP[t, b, q], RHO[t, b, q]
                 diff = mq - mp
                 gA_mu[b, t, q] = (k_ * diff * rho + gz) * (1.0 - mq * mq)
                 gA_ls[b, t, q] = k_ * (sq * sq * rho - 1.0) + gz * sq * eps[b, t, q]
                 if fixed:
-                    g[D + q], g[D + Z + q] = 0.0, 0.0
+                    gb[D + q], gb[D + Z + q] = 0.0, 0.0
                 else:
-                    g[D + q] = -k_ * diff * rho * (1.0 - mp * mp)
-                    g[D + Z + q] = k_ * (1.0 - (sq * sq + diff * diff) * rho)
+                    gb[D + q] = -k_ * diff * rho * (1.0 - mp * mp)
+                    gb[D + Z + q] = k_ * (1.0 - (sq * sq + diff * diff) * rho)
             for k in range(nx):
                 if t > 0:
-                    g[ro + k] = 2.0 * rec_w[b, t - 1, k] * (Xp[b, t - 1, k] - X_tgt[b, t - 1, k])
+                    gb[ro + k] = 2.0 * rec_w[b, t - 1, k] * (Xp[t - 1, b, k] - X_tgt[b, t - 1, k])
                 else:
-                    g[ro + k] = 0.0
+                    gb[ro + k] = 0.0
 
 
 @njit(**_JIT)

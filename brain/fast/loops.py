@@ -27,13 +27,15 @@ def _scratch(glob, B, T):
     Rp = (D + 2 * Z + nx + PAD - 1) // PAD * PAD
     fz = (np.zeros((Rp, Kp)), np.zeros((Kp, Rp)), np.zeros(Rp), np.zeros((Z, Kp)))
     grads = (np.zeros((Rp, Kp)), np.zeros(Rp), np.zeros((Z, Kp)))
+    # per-step stores, time-major (T, B, .): see kernels.forward
     st = (
-        np.zeros((B, T, Kp)), np.zeros((B, T, Kp)), np.zeros((B, T, Z)), np.zeros((B, T, Z)),
-        np.zeros((B, T, Z)), np.zeros((B, T, Z)), np.zeros((B, T, Z)), np.zeros((B, T, nx)),
+        np.zeros((T, B, Kp)), np.zeros((T, B, Kp)), np.zeros((T, B, Z)), np.zeros((T, B, Z)),
+        np.zeros((T, B, Z)), np.zeros((T, B, Z)), np.zeros((T, B, Z)), np.zeros((T, B, nx)),
     )  # fmt: skip
-    vec = (np.zeros(Rp), np.zeros(Rp), np.zeros(Kp), np.zeros(Kp))
-    ibuf = np.zeros(Kp, dtype=np.int64)
-    vm = (np.zeros(Kp), ibuf, ibuf.view(np.float64))
+    vec = (np.zeros((B, Rp)), np.zeros((B, Rp)), np.zeros((B, Kp)), np.zeros((B, Kp)))
+    nv = B * max(Kp, 2 * Z)  # the longest vector-math call: tanh of a step's (B, Kp) block
+    ibuf = np.zeros(nv, dtype=np.int64)
+    vm = (np.zeros(nv), ibuf, ibuf.view(np.float64))
     return fz, grads, st, vec, vm
 
 

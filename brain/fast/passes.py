@@ -45,16 +45,16 @@ def posterior_pass(
         MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, eps,
         X_tgt, rec_w, d_init, h_init, Ds, Hs, Zs, MQ, SQ, MP, RHO, Xp, y, klq, tmp, ib, fb,
     )  # fmt: skip
-    Xo[:] = Xp
-    MQo[:] = MQ
-    SQo[:] = SQ
-    MPo[:] = MP
-    for b in range(B):
+    for b in range(B):  # the stores are time-major (T, B, .)
         for t in range(T):
+            Xo[b, t] = Xp[t, b]
+            MQo[b, t] = MQ[t, b]
+            SQo[b, t] = SQ[t, b]
+            MPo[b, t] = MP[t, b]
             for q in range(RHO.shape[2]):
-                SPo[b, t, q] = 1.0 / math.sqrt(RHO[b, t, q])  # RHO = sigma_p^-2
-        h_out[b] = Hs[b, T - 1]
-        d_out[b] = Ds[b, T - 1]
+                SPo[b, t, q] = 1.0 / math.sqrt(RHO[t, b, q])  # RHO = sigma_p^-2
+        h_out[b] = Hs[T - 1, b]
+        d_out[b] = Ds[T - 1, b]
     return rec
 
 
