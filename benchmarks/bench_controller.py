@@ -7,7 +7,13 @@ Reported per run: achieved rate, cycle time median/p99/max, overruns, missed dea
 p99/max period jitter, and the scheduling policy actually used (SCHED_FIFO when permitted,
 for the loop thread and the simulator process; else SCHED_OTHER).
 
-    python benchmarks/bench_controller.py                 # 30 s per run
+Machine stalls (stall_probe.py): first a probe-only phase with nothing of ours running
+(`--probe-alone`, before the simulator starts), then the probes run alongside each run.
+Per phase: probe stalls per CPU and steal time; per run, each overrun that missed deadlines
+and whether a probe stall on any CPU overlapped it, and the missed deadlines inside machine
+stalls vs outside them.
+
+    python benchmarks/bench_controller.py                 # 30 s per run, 30 s probe alone
     python benchmarks/bench_controller.py --duration 600  # the 10-minute run
 """
 
@@ -21,6 +27,7 @@ import sys
 import time
 
 import numpy as np
+from stall_probe import StallProbe, attribute, stall_table
 
 from robotctl.buffer_ipc import BufferProducer, ProducerError
 from robotctl.config import load_robot_config
@@ -87,9 +94,12 @@ def one_run(ports: dict, duration: float, realtime: bool, sock_dir: str) -> dict
         for e in readies:  # producers imported and publishing before the loop starts
             if not e.wait(120):
                 raise RuntimeError("producer processes did not start within 120 s")
-        with Controller(cfgs, settings) as ctrl:
+        # Probes first: their start-up (spawn, imports) must not fall into the run.
+        with StallProbe() as probe, Controller(cfgs, settings) as ctrl:
             summary = ctrl.run(duration=duration)
             summary["worst"] = worst_cycles(ctrl.stats)
+            summary["t_first"] = ctrl.stats.t_first
+        summary["probe"] = probe.result
     finally:
         stop.set()
         for p in procs:
@@ -140,16 +150,67 @@ def show(name: str, s: dict) -> dict:
         )
         for e in r["events"][1:]:  # after "torque on ...": anything that went wrong
             print(f"    event: {e}")
+    show_probe(s["probe"])
+    show_attribution(s)
     return row
+
+
+def show_probe(res: dict) -> None:
+    print(f"  machine stalls (probe, {res['seconds']:.1f} s, 1 ms deadlines, > 2 ms late):")
+    for line in stall_table(res):
+        print(f"    {line}")
+
+
+def show_attribution(s: dict) -> None:
+    """Each overrun that missed deadlines, and the probe stalls that overlapped it."""
+    a = attribute(s["overrun_events"], s["probe"]["stalls"])
+    t_ref = s["t_first"] or 0.0
+    dropped = s["overruns"] - len(s["overrun_events"])
+    print(
+        f"  overruns that missed deadlines: {len(a['events'])}"
+        + (f" (of the last {len(s['overrun_events'])} overruns kept)" if dropped > 0 else "")
+    )
+    for e in a["events"]:
+        ev = e["event"]
+        secs = sorted(ev["sections_s"].items(), key=lambda kv: -kv[1])[:2]
+        top = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in secs)
+        print(
+            f"    at {ev['start'] - t_ref:8.3f} s: cycle {ev['cycle_s'] * 1e3:6.1f} ms, "
+            f"start late {ev['late_s'] * 1e3:5.1f} ms, missed {ev['missed']} "
+            f"(longest sections: {top} ms)"
+        )
+        if not e["stalls"]:
+            print("      no probe stall overlapped it")
+            continue
+        stalled = ", ".join(f"cpu {c} {v * 1e3:.1f} ms" for c, v in sorted(e["stalled_s"].items()))
+        print(f"      stalled inside [start - 8 ms, end]: {stalled}; stalls:")
+        hits = [f"cpu {c} at {t0 - t_ref:.3f} s {dt * 1e3:.1f} ms" for c, t0, dt in e["stalls"]]
+        print("        " + "; ".join(hits))
+    print(
+        f"  missed deadlines inside machine stalls {a['missed_in_stalls']}, "
+        f"outside {a['missed_outside']}"
+    )
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per run (30)")
     ap.add_argument("--no-realtime", action="store_true", help="do not try SCHED_FIFO")
+    ap.add_argument(
+        "--probe-alone",
+        type=float,
+        default=30.0,
+        metavar="SECONDS",
+        help="stall probe with nothing else of ours running, before the simulator (30; 0: skip)",
+    )
     args = ap.parse_args()
     from hil_sim import SimConfig, Simulator
 
+    if args.probe_alone > 0:
+        with StallProbe() as probe:
+            time.sleep(args.probe_alone)
+        print("[probe alone: nothing else of this benchmark running]")
+        show_probe(probe.result)
     realtime = not args.no_realtime
     sock_dir = f"/tmp/bench-ctrl-{os.getpid()}"
     with Simulator(SimConfig.default(), stepped=False) as sim:

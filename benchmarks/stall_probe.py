@@ -101,15 +101,22 @@ def _probe(cpu: int, period: float, threshold: float, priority: int, conn, go, s
     conn.close()
 
 
-def steal_ticks() -> dict[int, int]:
-    """Steal time per CPU from /proc/stat, in USER_HZ ticks ({} where there is none)."""
+# /proc/stat per-CPU fields (after user nice system idle iowait) kept by the probe.
+STAT_FIELDS = {"irq": 5, "softirq": 6, "steal": 7}
+
+
+def cpu_ticks() -> dict[int, dict[str, int]]:
+    """Per CPU, irq, softirq and steal time from /proc/stat in USER_HZ ticks ({} where there
+    is no /proc/stat). Steal is what the hypervisor says it ran instead of this vCPU; irq
+    and softirq time is guest kernel work that even a SCHED_FIFO 70 probe cannot outrank.
+    All three are sampled at the tick, so only coarse (10 ms at USER_HZ 100)."""
     out = {}
     try:
         with open("/proc/stat") as f:
             for line in f:
                 name, *vals = line.split()
                 if name.startswith("cpu") and name != "cpu" and len(vals) >= 8:
-                    out[int(name[3:])] = int(vals[7])
+                    out[int(name[3:])] = {k: int(vals[i]) for k, i in STAT_FIELDS.items()}
     except OSError:
         pass
     return out
@@ -123,7 +130,7 @@ class StallProbe:
       t_start (monotonic s), seconds, threshold_s, period_s,
       cpus: {cpu: {scheduling, wakeups, max_late_s, stall_count, stalls_dropped}},
       stalls: [(cpu, start, lateness), ...] sorted by start (monotonic s, s),
-      steal_s: {cpu: steal seconds over the run}.
+      steal_s, irq_s, softirq_s: {cpu: seconds of each over the run} (/proc/stat).
     """
 
     def __init__(
@@ -170,7 +177,7 @@ class StallProbe:
         except BaseException:
             self._end()
             raise
-        self._steal0 = steal_ticks()
+        self._ticks0 = cpu_ticks()
         self._t0 = time.monotonic()
         self._go.set()
         return self
@@ -179,7 +186,7 @@ class StallProbe:
         if not self._procs:
             raise RuntimeError("stall probe: stop() without start()")
         seconds = time.monotonic() - self._t0
-        steal1 = steal_ticks()
+        ticks1 = cpu_ticks()
         self._stop.set()
         reports = []
         try:
@@ -210,8 +217,11 @@ class StallProbe:
                 for r in reports
             },
             "stalls": stalls,
-            "steal_s": {c: (steal1[c] - self._steal0[c]) / hz for c in self.cpus if c in steal1},
         }
+        for k in STAT_FIELDS:  # steal_s, irq_s, softirq_s: {cpu: seconds over the run}
+            self.result[f"{k}_s"] = {
+                c: (ticks1[c][k] - self._ticks0[c][k]) / hz for c in self.cpus if c in ticks1
+            }
         return self.result
 
     def _end(self) -> None:
@@ -248,8 +258,10 @@ def attribute(events, stalls, lead_s: float = 0.008) -> dict:
     lateness) from the probe. An event is in a stall when [start - lead_s, start + cycle_s]
     overlaps [stall start, stall start + lateness] of any CPU's stall: lead_s (one 125 Hz
     period) covers the wake-up before the cycle, which a stall delays too. Only events that
-    missed deadlines are listed. Returns {events: [(event, [stalls overlapping])],
-    missed_in_stalls, missed_outside}.
+    missed deadlines are listed, each as {event, stalls: the overlapping ones, stalled_s:
+    {cpu: time of that CPU's stalls inside the window}} (how much of the overrun a stall can
+    account for: a 2 ms stall inside a 20 ms cycle overlaps it but does not explain it).
+    Returns {events, missed_in_stalls, missed_outside}.
     """
     out = []
     inside = outside = 0
@@ -259,7 +271,10 @@ def attribute(events, stalls, lead_s: float = 0.008) -> dict:
         a0 = ev["start"] - lead_s
         a1 = ev["start"] + ev["cycle_s"]
         hit = [s for s in stalls if overlaps(a0, a1, s[1], s[1] + s[2])]
-        out.append((ev, hit))
+        stalled: dict[int, float] = {}
+        for cpu, s0, late in hit:
+            stalled[cpu] = stalled.get(cpu, 0.0) + min(a1, s0 + late) - max(a0, s0)
+        out.append({"event": ev, "stalls": hit, "stalled_s": stalled})
         if hit:
             inside += ev["missed"]
         else:
@@ -268,17 +283,20 @@ def attribute(events, stalls, lead_s: float = 0.008) -> dict:
 
 
 def stall_table(result: dict, limits=(0.002, 0.008)) -> list[str]:
-    """Lines for people: per CPU, stalls above each limit, max and total stalled ms, steal."""
+    """Lines for people: per CPU, stalls above each limit, max and total stalled ms, and
+    steal, irq and softirq time."""
     lines = []
     for cpu, c in sorted(result["cpus"].items()):
         lates = [late for k, _, late in result["stalls"] if k == cpu]
         counts = "  ".join(f">{lim * 1e3:g} ms {sum(x > lim for x in lates):4d}" for lim in limits)
-        steal = result["steal_s"].get(cpu)
-        steal_txt = f"{steal * 1e3:.0f} ms" if steal is not None else "n/a"
+        ticks = "  ".join(
+            f"{k} {result[f'{k}_s'][cpu] * 1e3:.0f} ms" if cpu in result[f"{k}_s"] else f"{k} n/a"
+            for k in ("steal", "irq", "softirq")
+        )
         lines.append(
             f"cpu {cpu}: {c['wakeups']} wake-ups, stalls {counts}  "
             f"max {c['max_late_s'] * 1e3:.1f} ms  total {sum(lates) * 1e3:.1f} ms  "
-            f"steal {steal_txt}  [{c['scheduling']}]"
+            f"{ticks}  [{c['scheduling']}]"
         )
     return lines
 
