@@ -171,9 +171,7 @@ class StallProbe:
                 child.close()
                 self._procs.append((p, parent))
             for p, conn in self._procs:
-                if not conn.poll(timeout):
-                    raise RuntimeError(f"{p.name} (pid {p.pid}) did not start in {timeout} s")
-                conn.recv()
+                _recv(p, conn, timeout, "did not start")
         except BaseException:
             self._end()
             raise
@@ -191,9 +189,7 @@ class StallProbe:
         reports = []
         try:
             for p, conn in self._procs:
-                if not conn.poll(timeout):
-                    raise RuntimeError(f"stall probe {p.name} (pid {p.pid}) sent no result")
-                reports.append(conn.recv())
+                reports.append(_recv(p, conn, timeout, "sent no result"))
         finally:
             self._end()
         hz = os.sysconf("SC_CLK_TCK")
@@ -226,6 +222,8 @@ class StallProbe:
 
     def _end(self) -> None:
         """Join every probe; one that does not finish is killed by its PID."""
+        self._go.set()  # a probe still waiting to start goes straight to its end
+        self._stop.set()
         for p, conn in self._procs:
             p.join(5.0)
             if p.is_alive():
@@ -244,6 +242,15 @@ class StallProbe:
             else:  # the watched work failed: end the probes, keep its exception
                 with contextlib.suppress(Exception):
                     self.stop()
+
+
+def _recv(p, conn, timeout: float, what: str):
+    try:
+        if conn.poll(timeout):
+            return conn.recv()
+    except EOFError:  # the probe died: its pipe closed with nothing in it
+        pass
+    raise RuntimeError(f"{p.name} (pid {p.pid}) {what} (exit code {p.exitcode})")
 
 
 def overlaps(a0: float, a1: float, b0: float, b1: float) -> bool:
