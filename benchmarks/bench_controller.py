@@ -173,11 +173,11 @@ def show_attribution(s: dict) -> None:
     for e in a["events"]:
         ev = e["event"]
         secs = sorted(ev["sections_s"].items(), key=lambda kv: -kv[1])[:2]
-        top = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in secs)
+        top = ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in secs) or "none recorded"
         print(
             f"    at {ev['start'] - t_ref:8.3f} s: cycle {ev['cycle_s'] * 1e3:6.1f} ms, "
             f"start late {ev['late_s'] * 1e3:5.1f} ms, missed {ev['missed']} "
-            f"(longest sections: {top} ms)"
+            f"(longest sections: {top})"
         )
         if not e["stalls"]:
             print("      no probe stall overlapped it")
