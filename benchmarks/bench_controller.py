@@ -15,11 +15,13 @@ stalls vs outside them.
 
     python benchmarks/bench_controller.py                 # 30 s per run, 30 s probe alone
     python benchmarks/bench_controller.py --duration 600  # the 10-minute run
+    python benchmarks/bench_controller.py --no-probe --probe-alone 0  # without probes
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing as mp
 import os
 import subprocess
@@ -68,7 +70,7 @@ def set_fifo(pid: int, prio: int) -> str:
         return f"SCHED_OTHER ({e})"
 
 
-def one_run(ports: dict, duration: float, realtime: bool, sock_dir: str) -> dict:
+def one_run(ports: dict, duration: float, realtime: bool, sock_dir: str, probe: bool) -> dict:
     cfgs = [(load_robot_config(n), ports[n]) for n in ROBOTS]
     settings = ControllerSettings(
         realtime=realtime,
@@ -95,11 +97,12 @@ def one_run(ports: dict, duration: float, realtime: bool, sock_dir: str) -> dict
             if not e.wait(120):
                 raise RuntimeError("producer processes did not start within 120 s")
         # Probes first: their start-up (spawn, imports) must not fall into the run.
-        with StallProbe() as probe, Controller(cfgs, settings) as ctrl:
+        probes = StallProbe() if probe else contextlib.nullcontext()
+        with probes, Controller(cfgs, settings) as ctrl:
             summary = ctrl.run(duration=duration)
             summary["worst"] = worst_cycles(ctrl.stats)
             summary["t_first"] = ctrl.stats.t_first
-        summary["probe"] = probe.result
+        summary["probe"] = probes.result if probe else None
     finally:
         stop.set()
         for p in procs:
@@ -150,8 +153,9 @@ def show(name: str, s: dict) -> dict:
         )
         for e in r["events"][1:]:  # after "torque on ...": anything that went wrong
             print(f"    event: {e}")
-    show_probe(s["probe"])
-    show_attribution(s)
+    if s["probe"] is not None:
+        show_probe(s["probe"])
+        show_attribution(s)
     return row
 
 
@@ -203,6 +207,11 @@ def main() -> int:
         metavar="SECONDS",
         help="stall probe with nothing else of ours running, before the simulator (30; 0: skip)",
     )
+    ap.add_argument(
+        "--no-probe",
+        action="store_true",
+        help="no stall probes alongside the runs (to see what the probes cost the loop)",
+    )
     args = ap.parse_args()
     from hil_sim import SimConfig, Simulator
 
@@ -220,10 +229,11 @@ def main() -> int:
             # The simulator is the servos: it must not be starved by the load either.
             sim_sched = set_fifo(sim_pid, 40)
         print(f"simulator pid {sim_pid}: {sim_sched}; cores: {os.cpu_count()}")
-        base = one_run(sim.ports, args.duration, realtime, sock_dir)
+        probe = not args.no_probe
+        base = one_run(sim.ports, args.duration, realtime, sock_dir, probe)
         hogs = [busy(), busy()]
         try:
-            loaded = one_run(sim.ports, args.duration, realtime, sock_dir)
+            loaded = one_run(sim.ports, args.duration, realtime, sock_dir, probe)
         finally:
             for h in hogs:
                 h.kill()
