@@ -125,6 +125,35 @@ def unfuse_grad(dM, dc, dWz, lay, glob, G):
 
 
 @njit(**_JIT)
+def row_cols(lay, glob, Rp):
+    """(Rp // 4, 2) int64: for each block of 4 rows of M, the columns [lo, hi) outside
+    which all 4 rows are zero (rounded out to multiples of 4; [0, 0) for padding blocks).
+    A recurrent row of layer l reads the state slice [lo_l, hi_l) (d of layers l-1, l, l+1),
+    a prior row layer l's own d, an output row d^0: the backward's matvec and weight-gradient
+    update skip the rest, ~1/3 of M for the paper's network."""
+    D, Z, nx = glob[G_DTOT], glob[G_ZTOT], glob[G_NX]
+    lo, hi = np.full(Rp, 1 << 30), np.zeros(Rp, dtype=np.int64)
+    for l in range(lay.shape[0]):
+        dl, zl, doff, zoff = lay[l, L_D], lay[l, L_Z], lay[l, L_DOFF], lay[l, L_ZOFF]
+        for i in range(doff, doff + dl):
+            lo[i], hi[i] = lay[l, L_LO], lay[l, L_HI]
+        for j in range(zl):
+            for r in (D + zoff + j, D + Z + zoff + j):
+                lo[r], hi[r] = doff, doff + dl
+    for k in range(nx):
+        lo[D + 2 * Z + k], hi[D + 2 * Z + k] = 0, lay[0, L_D]
+    out = np.zeros((Rp // 4, 2), dtype=np.int64)
+    for blk in range(Rp // 4):
+        a, e = 1 << 30, 0
+        for r in range(4 * blk, 4 * blk + 4):
+            if hi[r] > 0:
+                a, e = min(a, lo[r]), max(e, hi[r])
+        if e > 0:
+            out[blk, 0], out[blk, 1] = a // 4 * 4, (e + 3) // 4 * 4
+    return out
+
+
+@njit(**_JIT)
 def forward(MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, eps,
             X_tgt, rec_w, d_init, h_init, Ds, Hs, Zs, MQ, SQ, MP, RHO, Xp, Y, klq, tmp, ibuf,
             fbuf):  # fmt: skip
@@ -217,24 +246,26 @@ def forward(MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
 
 
 @njit(**_JIT)
-def backward(M, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, rec_w,
+def backward(M, Wz, rc, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, rec_w,
              d_init, Ds, Zs, MQ, SQ, MP, RHO, Xp, dM, dc, dWz, gA_mu, gA_ls, G, GD,
              carry):  # fmt: skip
-    """BPTT through the pass `forward` stored (time-major stores, as there). Writes gA_mu,
+    """BPTT through the pass `forward` stored (time-major stores, as there); rc = row_cols of
+    M. Writes gA_mu,
     gA_ls (B, T, Z) and adds the fused weight gradients into dM (Rp, Kp), dc (Rp,), dWz
     (Z, Kp) (caller zeroes them); empty dM (0 rows) skips every weight gradient (frozen
-    weights, inference). G (B, Rp), GD, carry (B, Kp) are scratch: nothing is allocated.
+    weights, inference). G (B, Rp), GD, carry (B, Kp) are scratch (only the small GZ is
+    allocated here).
     All B sequences go back through a step together, as in forward: each 4-row slice of M
     serves every sequence from L1, and dM += G_t^T S_t is a rank-B update per step applied
     4 sequences at a time (4 FMAs per load/store of dM)."""
     B, T = A_mu.shape[0], A_mu.shape[1]
     D, Z, nx = glob[G_DTOT], glob[G_ZTOT], glob[G_NX]
-    Kp = M.shape[1]
     want_w = dM.shape[0] > 0  # a runtime flag, not a literal: one compiled specialisation
     ro = D + 2 * Z
     rq = (ro + nx + 3) // 4 * 4  # <= Rp; padding rows of G stay zero
     carry[:] = 0.0
     G[:] = 0.0
+    GZ = np.empty((B, Z))  # dF/dz of the step, per sequence
     for b in range(B):
         for k in range(nx):
             G[b, ro + k] = 2.0 * rec_w[b, T - 1, k] * (Xp[T - 1, b, k] - X_tgt[b, T - 1, k])
@@ -245,34 +276,39 @@ def backward(M, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tg
                 for r in range(rq):
                     dc[r] += G[b, r]
             b0 = 0
+            # (outside rc's bounds dM collects products with zero weights: unfuse drops them)
+            # Bounded loops index slices from 0: an index numba cannot prove >= 0 gets a
+            # negative-index check that stops LLVM vectorising (2x slower).
             while b0 + 4 <= B:
                 for r in range(rq):
+                    klo, khi = rc[r >> 2, 0], rc[r >> 2, 1]
                     g0, g1, g2, g3 = G[b0, r], G[b0 + 1, r], G[b0 + 2, r], G[b0 + 3, r]
-                    s0, s1, s2, s3 = dt[b0], dt[b0 + 1], dt[b0 + 2], dt[b0 + 3]
-                    dr = dM[r]
-                    for k in range(Kp):
+                    s0, s1 = dt[b0, klo:khi], dt[b0 + 1, klo:khi]
+                    s2, s3 = dt[b0 + 2, klo:khi], dt[b0 + 3, klo:khi]
+                    dr = dM[r, klo:khi]
+                    for k in range(khi - klo):
                         dr[k] += g0 * s0[k] + g1 * s1[k] + g2 * s2[k] + g3 * s3[k]
                 b0 += 4
             for b in range(b0, B):  # the last B mod 4 sequences, one at a time
-                sb = dt[b]
                 for r in range(rq):
+                    klo, khi = rc[r >> 2, 0], rc[r >> 2, 1]
                     gr = G[b, r]
-                    dr = dM[r]
-                    for k in range(Kp):
+                    sb, dr = dt[b, klo:khi], dM[r, klo:khi]
+                    for k in range(khi - klo):
                         dr[k] += gr * sb[k]
         if t < 0:
             break
         GD[:] = 0.0
         for r in range(0, rq, 4):  # 4 rows per pass, as in forward
+            klo, khi = rc[r >> 2, 0], rc[r >> 2, 1]
+            m0, m1, m2, m3 = M[r, klo:khi], M[r + 1, klo:khi], M[r + 2, klo:khi], M[r + 3, klo:khi]
             for b in range(B):
                 g0, g1, g2, g3 = G[b, r], G[b, r + 1], G[b, r + 2], G[b, r + 3]
                 if g0 == 0.0 and g1 == 0.0 and g2 == 0.0 and g3 == 0.0:
                     continue  # e.g. unobserved output dims
-                gdb = GD[b]
-                for k in range(Kp):
-                    gdb[k] += g0 * M[r, k] + g1 * M[r + 1, k] + g2 * M[r + 2, k] + g3 * M[r + 3, k]
-        fixed = prior_first and t == 0
-        kt = kw_first if t == 0 else kw
+                gdb = GD[b, klo:khi]
+                for k in range(khi - klo):
+                    gdb[k] += g0 * m0[k] + g1 * m1[k] + g2 * m2[k] + g3 * m3[k]
         for b in range(B):
             gb, gdb, cb, db = G[b], GD[b], carry[b], dt[b]
             for i in range(D):
@@ -280,14 +316,47 @@ def backward(M, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tg
                 gh = gdb[i] * (1.0 - x * x) + cb[i]
                 cb[i] = (1.0 - tiu[i]) * gh
                 gb[i] = tiu[i] * gh
+        # gz = W_zd^T gpre and dW_zd += gpre z^T per latent, 4 sequences per pass: short
+        # loops over one layer's units, whose setup (not their few FMAs) had cost ~4 ms an
+        # epoch when run once per sequence and latent
+        for q in range(Z):
+            lo, hi = zrows[q, 0], zrows[q, 1]
+            wq = Wz[q, lo:hi]
+            dq = dWz[q, lo:hi] if want_w else wq  # (not written when not want_w)
+            b0 = 0
+            while b0 + 4 <= B:
+                g0, g1 = G[b0, lo:hi], G[b0 + 1, lo:hi]
+                g2, g3 = G[b0 + 2, lo:hi], G[b0 + 3, lo:hi]
+                a0 = a1 = a2 = a3 = 0.0
+                for i in range(hi - lo):
+                    w = wq[i]
+                    a0 += g0[i] * w
+                    a1 += g1[i] * w
+                    a2 += g2[i] * w
+                    a3 += g3[i] * w
+                GZ[b0, q], GZ[b0 + 1, q], GZ[b0 + 2, q], GZ[b0 + 3, q] = a0, a1, a2, a3
+                if want_w:
+                    z0, z1 = Zs[t, b0, q], Zs[t, b0 + 1, q]
+                    z2, z3 = Zs[t, b0 + 2, q], Zs[t, b0 + 3, q]
+                    for i in range(hi - lo):
+                        dq[i] += z0 * g0[i] + z1 * g1[i] + z2 * g2[i] + z3 * g3[i]
+                b0 += 4
+            for b in range(b0, B):
+                gq = G[b, lo:hi]
+                a = 0.0
+                for i in range(hi - lo):
+                    a += gq[i] * wq[i]
+                GZ[b, q] = a
+                if want_w:
+                    zq = Zs[t, b, q]
+                    for i in range(hi - lo):
+                        dq[i] += zq * gq[i]
+        fixed = prior_first and t == 0
+        kt = kw_first if t == 0 else kw
+        for b in range(B):
+            gb = G[b]
             for q in range(Z):
-                zq = Zs[t, b, q]
-                gz = 0.0
-                for i in range(zrows[q, 0], zrows[q, 1]):
-                    gz += gb[i] * Wz[q, i]
-                    if want_w:
-                        dWz[q, i] += gb[i] * zq
-                k_ = kt[q]
+                gz, k_ = GZ[b, q], kt[q]
                 mq, sq, mp, rho = MQ[t, b, q], SQ[t, b, q], MP[t, b, q], RHO[t, b, q]
                 diff = mq - mp
                 gA_mu[b, t, q] = (k_ * diff * rho + gz) * (1.0 - mq * mq)
