@@ -234,8 +234,28 @@ def forward(MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
                 diff = mq[q] - mp[q]
                 klv = lp - s + 0.5 * (sq[q] * sq[q] + diff * diff) * rho[q] - 0.5
                 klq[q] += kt[q] * klv
-                for i in range(zrows[q, 0], zrows[q, 1]):
-                    yb[i] += zq * Wz[q, i]
+        # y += W_zd z per latent over its layer's units, 4 sequences per pass (as backward)
+        for q in range(Z):
+            lo, hi = zrows[q, 0], zrows[q, 1]
+            wq = Wz[q, lo:hi]
+            b0 = 0
+            while b0 + 4 <= B:
+                z0, z1, z2, z3 = Zs[t, b0, q], Zs[t, b0 + 1, q], Zs[t, b0 + 2, q], Zs[t, b0 + 3, q]
+                y0, y1 = Y[b0, lo:hi], Y[b0 + 1, lo:hi]
+                y2, y3 = Y[b0 + 2, lo:hi], Y[b0 + 3, lo:hi]
+                for i in range(hi - lo):
+                    w = wq[i]
+                    y0[i] += z0 * w
+                    y1[i] += z1 * w
+                    y2[i] += z2 * w
+                    y3[i] += z3 * w
+                b0 += 4
+            for b in range(b0, B):
+                zq, yq = Zs[t, b, q], Y[b, lo:hi]
+                for i in range(hi - lo):
+                    yq[i] += zq * wq[i]
+        for b in range(B):
+            yb = Y[b]
             hprev = h_init[b] if t == 0 else Hs[t - 1, b]
             hcur = Hs[t, b]
             for i in range(D):
