@@ -29,25 +29,30 @@ _C = tuple(1.0 / math.factorial(k) for k in range(2, 14))
 _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10, _C11, _C12, _C13 = _C
 
 
+@njit(inline="always", **_JIT)
+def _expm1_reduced(xi):
+    """(expm1(r), n) with xi = n ln2 + r, |r| <= ln2/2; inlined into each vector loop."""
+    kf = math.floor(xi * _INV_LN2 + 0.5)
+    r = (xi - kf * _LN2_HI) - kf * _LN2_LO
+    p = _C12 + r * _C13
+    p = _C11 + r * p
+    p = _C10 + r * p
+    p = _C9 + r * p
+    p = _C8 + r * p
+    p = _C7 + r * p
+    p = _C6 + r * p
+    p = _C5 + r * p
+    p = _C4 + r * p
+    p = _C3 + r * p
+    p = _C2 + r * p
+    return r + r * r * p, kf
+
+
 @njit(**_JIT)
 def _reduce(x, n, out, ibuf):
     """out[i] = expm1(r_i), ibuf[i] = bits of 2^(n_i), where x[i] = n_i ln2 + r_i."""
     for i in range(n):
-        xi = min(max(x[i], -700.0), 700.0)
-        kf = math.floor(xi * _INV_LN2 + 0.5)
-        r = (xi - kf * _LN2_HI) - kf * _LN2_LO
-        p = _C12 + r * _C13
-        p = _C11 + r * p
-        p = _C10 + r * p
-        p = _C9 + r * p
-        p = _C8 + r * p
-        p = _C7 + r * p
-        p = _C6 + r * p
-        p = _C5 + r * p
-        p = _C4 + r * p
-        p = _C3 + r * p
-        p = _C2 + r * p
-        out[i] = r + r * r * p
+        out[i], kf = _expm1_reduced(min(max(x[i], -700.0), 700.0))
         ibuf[i] = (np.int64(kf) + 1023) << 52
 
 
@@ -74,26 +79,12 @@ def vtanh(x, n, out, tmp, ibuf, fbuf):
     """out[:n] = tanh(x[:n]) = -expm1(-2|x|) / (expm1(-2|x|) + 2) with x's sign: no
     cancellation near 0, no overflow for large |x|. tmp: float scratch >= n.
 
-    _reduce's steps written out in one pass, then one pass to finish: the same arithmetic
-    as vexpm1 (bit-identical results), but 2 passes over memory instead of 4 and no
-    in-place (aliased) call; measured 3x faster on 70 units, where tanh of every d had been
-    a third of the forward pass."""
+    _reduce's pass, then one pass to finish: the same arithmetic as vexpm1 (bit-identical
+    results), but 2 passes over memory instead of 4 and no in-place (aliased) call;
+    measured 3x faster on 70 units, where tanh of every d had been a third of the forward
+    pass."""
     for i in range(n):
-        xi = max(-2.0 * abs(x[i]), -700.0)
-        kf = math.floor(xi * _INV_LN2 + 0.5)
-        r = (xi - kf * _LN2_HI) - kf * _LN2_LO
-        p = _C12 + r * _C13
-        p = _C11 + r * p
-        p = _C10 + r * p
-        p = _C9 + r * p
-        p = _C8 + r * p
-        p = _C7 + r * p
-        p = _C6 + r * p
-        p = _C5 + r * p
-        p = _C4 + r * p
-        p = _C3 + r * p
-        p = _C2 + r * p
-        tmp[i] = r + r * r * p
+        tmp[i], kf = _expm1_reduced(max(-2.0 * abs(x[i]), -700.0))
         ibuf[i] = (np.int64(kf) + 1023) << 52
     for i in range(n):
         s = fbuf[i]
