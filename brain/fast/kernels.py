@@ -8,9 +8,12 @@ pre-activations, rows [D+2Z, D+2Z+n_x) step t's output X_t. So step t of the for
 y = c + M S_{t-1} (giving X_{t-1} too), then z_t, then h_t, d_t; one extra matvec after the
 last step yields X_{T-1}. The forward matvec runs over MT (M transposed, row-padded) as
 axpys and the backward over M as axpys: unit-stride inner loops of a padded length, which
-LLVM vectorises without remainder loops and without horizontal reductions. (Skipping M's
-zero blocks with per-row/column loop bounds was tried: 2.5x slower, the loops then no longer
-vectorise as well; the dense padded loops waste ~30 % multiply-adds on zeros instead.)
+LLVM vectorises without horizontal reductions. Both passes go through time with all B
+sequences of a step together (stores are time-major): a slice of M then serves every
+sequence while it is in L1, the tanh/exp calls run over a step's whole batch, and the
+short per-latent loops over one layer's units run 4 sequences at a time. In the backward,
+`row_cols` bounds skip the zero blocks of M (the forward stays dense: its zero blocks do
+not line up by column).
 
 Backward, per step t going back in time (g* = dF/d*), D units with 1/tau per unit:
     g_rows(t) = [gpre_{t+1}, gprior_{t+1}, dX_t]           dX_t = 2 r_t (X_t - Xbar_t)
