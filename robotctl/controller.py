@@ -37,9 +37,11 @@ from robotctl.looptime import (
     deadlines_to_skip,
     hold_cpu_awake,
     leave_realtime,
+    lock_memory,
     release_cpu,
     sleep_until,
     try_realtime,
+    unlock_memory,
 )
 from robotctl.ports import resolve_port
 from robotctl.safety import CtrlState, EStop, SafetySettings
@@ -201,10 +203,11 @@ class Controller:
         s = self.settings
         st = self.stats
         self.scheduling = try_realtime(s.rt_priority) if s.realtime else "SCHED_OTHER"
-        qos_fd = None
+        qos_fd, locked = None, False
         if s.realtime:
             qos_fd, held = hold_cpu_awake()
-            self.scheduling += f"; {held}"
+            locked, mem = lock_memory()
+            self.scheduling += f"; {held}; {mem}"
         # Created after the scheduling change: Linux threads inherit their creator's policy.
         pool = (
             ThreadPoolExecutor(len(self.robots), thread_name_prefix="bus")
@@ -288,6 +291,7 @@ class Controller:
             if s.realtime:
                 leave_realtime()
                 release_cpu(qos_fd)
+                unlock_memory(locked)
             gc.unfreeze()
             sys.setswitchinterval(old_switch)
             if self.estop.triggered:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import time
 from collections import deque
 
@@ -176,6 +177,37 @@ def release_cpu(fd: int | None) -> None:
     if fd is not None:
         with contextlib.suppress(OSError):
             os.close(fd)
+
+
+MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+
+
+def _libc():
+    import ctypes
+    import ctypes.util
+
+    return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+
+
+def lock_memory() -> tuple[bool, str]:
+    """mlockall(MCL_CURRENT | MCL_FUTURE): every page of the process stays resident and new
+    ones are faulted in when mapped, so no page fault (swap-in, reclaimed page cache of a
+    library, a freed page the VM handed back to its host) lands inside a cycle. What
+    real-time loops on Linux do before their first cycle. Returns (locked, what was done)."""
+    if not sys.platform.startswith("linux"):
+        return False, "memory not locked (not Linux)"
+    import ctypes
+
+    libc = _libc()
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+        err = ctypes.get_errno()
+        return False, f"memory not locked (mlockall: {os.strerror(err)})"
+    return True, "memory locked (mlockall)"
+
+
+def unlock_memory(locked: bool) -> None:
+    if locked:
+        _libc().munlockall()
 
 
 def leave_realtime() -> None:
