@@ -63,7 +63,10 @@ def test_hold_then_torque_off_commands(make_sim, tmp_path):
         with pytest.raises(BusError):
             controller(sim, tmp_path / "c").start()
         assert c1.robot(ROBOT).endpoint.path.exists()
-        c1.producer(ROBOT).publish([time.monotonic() + 0.5], np.zeros((1, 6)))
+        # 3 s ahead: the socket is read from run()'s first cycle on, after a full garbage
+        # collection; in one CI run the datagram was taken in 0.86 s after publishing and a
+        # point already past on arrival is dropped as stale.
+        c1.producer(ROBOT).publish([time.monotonic() + 3.0], np.zeros((1, 6)))
         # Run until the loop has taken the datagram in (a guard, not a timing assertion).
         c1.run(duration=5.0, until=lambda: c1.robot(ROBOT).buffer.accepted >= 1)
         assert c1.robot(ROBOT).buffer.accepted == 1
