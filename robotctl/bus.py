@@ -36,7 +36,14 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from robotctl.bus_codec import STATE_ADDRESS, STATE_LENGTH, JointCodec
-from robotctl.bus_devices import power_on_if_off, register_value, scan_servos, wait_until_answering
+from robotctl.bus_devices import (
+    check_sub_controller,
+    power_on_if_off,
+    read_power,
+    register_value,
+    scan_servos,
+    wait_until_answering,
+)
 from robotctl.bus_devices import set_power as cm_set_power
 from robotctl.bus_link import DxlLink
 from robotctl.bus_types import BusLifecycle, BusState, BusStats, ServoInfo, model_name
@@ -116,7 +123,9 @@ class Op2Bus:
             return ": is the servo powered and wired, and is the baud right?"
         return f": is Dynamixel power on (ID {cid}, register 24)?"
 
-    def open(self) -> Op2Bus:
+    def open(self, power_on: bool = True) -> Op2Bus:
+        """power_on False: if the sub-controller reports Dynamixel power off, StateError
+        (nothing is switched on: e.g. for a last torque-off, where unpowered is safe)."""
         with self._lock:
             if self.state is not BusLifecycle.CLOSED:
                 raise StateError(f"open: bus of {self.config.name} is already {self.state.value}")
@@ -135,7 +144,11 @@ class Op2Bus:
             )
             link.open()
             try:
-                if cid is not None:
+                if cid is not None and not power_on:
+                    check_sub_controller(link, cid)
+                    if not read_power(link, cid):
+                        raise StateError(f"{self.config.name}: Dynamixel power is off")
+                elif cid is not None:
                     self.powered_on_by_open = power_on_if_off(link, cid)
                     if self.powered_on_by_open:
                         wait_until_answering(link, self._ids[0])

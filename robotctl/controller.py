@@ -64,6 +64,9 @@ class ControllerSettings:
     rt_priority: int = 50
     use_pid: bool = True  # host PID from JointConfig.pid (False: servo control only)
     parallel: bool = True  # one worker thread per bus when there are several robots
+    # A guardian process that turns torque off if this process dies without doing it
+    # (SIGKILL, OOM killer, native crash): robotctl.guardian.
+    guardian: bool = True
     sockets: bool = True  # bind a producer socket per robot (robotctl.buffer_ipc)
     socket_dir: str | None = None  # None: default_socket_path()
     log_rows_per_group: int = 500
@@ -106,7 +109,9 @@ class Controller:
         if bus_factory is None:
             from robotctl.bus import Op2Bus as bus_factory
         self._pairs = pairs
+        self._ports = ports
         self._bus_factory = bus_factory
+        self.guardian = None  # robotctl.guardian.Guardian while started
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.robots: list[RobotLoop] = []
         self.estop = EStop()
@@ -120,6 +125,11 @@ class Controller:
     def start(self) -> Controller:
         s = self.settings
         try:
+            if s.guardian:  # armed before any servo is touched
+                from robotctl.guardian import Guardian
+
+                cfgs = [c for c, _ in self._pairs]
+                self.guardian = Guardian(list(zip(cfgs, self._ports, strict=True)))
             for cfg, port in self._pairs:
                 cfg = replace(cfg, rate_hz=self.rate_hz)
                 bus = self._bus_factory(cfg, port)
@@ -160,6 +170,12 @@ class Controller:
                 r.bus.close()
             except Exception as e:  # noqa: BLE001 - closing must go on for the other robots
                 problems.append(f"{r.name}: closing the bus: {e}")
+        if self.guardian is not None:
+            # After a failed torque-off the guardian tries once more, now that the ports are free.
+            code = self.guardian.disarm(clean=not problems)
+            if problems:
+                problems.append(f"torque guardian tried again (exit code {code})")
+            self.guardian = None
         self.stopped = True
         self.stop_problems += problems
         return problems
