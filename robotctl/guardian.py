@@ -143,8 +143,8 @@ def main() -> int:
     for cfg, port in job["robots"]:
         what = _torque_off(cfg, port, job["wait"])
         print(
-            f"robotctl guardian: controller pid {job['owner']} ended without turning torque "
-            f"off: {cfg.name} on {port}: {what}",
+            f"robotctl guardian: process {job['owner']} ended without stopping its controller "
+            f"(killed?): {cfg.name} on {port}: {what}",
             file=sys.stderr,
             flush=True,
         )

@@ -70,7 +70,7 @@ def test_kill_9_of_the_controller_turns_torque_off(make_sim):
         _wait(lambda: not _torque_any(sim), 10, "torque off after kill -9")
         _wait(lambda: _gone(guardian), 10, "the guardian's exit")
         err = proc.stderr.read().decode()  # the guardian shares the controller's stderr
-        assert f"controller pid {proc.pid} ended without turning torque off" in err, err
+        assert f"process {proc.pid} ended without stopping its controller" in err, err
         assert f"{ROBOT} on {sim.ports[ROBOT]}" in err and ": torque off" in err, err
     finally:
         for pid in (proc.pid, guardian):
