@@ -16,7 +16,6 @@ import contextlib
 import os
 import socket
 import subprocess
-import sys
 import threading
 import weakref
 from multiprocessing.connection import Connection
@@ -24,6 +23,7 @@ from pathlib import Path
 
 from hil_sim.config import SimConfig
 from robotctl.errors import RobotctlError
+from robotctl.procs import python_module
 
 START_TIMEOUT_S = 60.0
 CALL_TIMEOUT_S = 120.0
@@ -57,13 +57,10 @@ class Simulator:
         if self._proc is not None:
             raise SimError("simulator already started")
         ours, theirs = socket.socketpair()
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parent.parent)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "hil_sim.server", str(theirs.fileno())],
+        self._proc = python_module(
+            "hil_sim.server",
+            str(theirs.fileno()),
             pass_fds=[theirs.fileno()],
-            env=env,
             stdin=subprocess.DEVNULL,
         )
         theirs.close()

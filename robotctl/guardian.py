@@ -30,7 +30,8 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
+
+from robotctl.procs import python_module
 
 DONE = b"DONE\n"
 ARMED = b"armed\n"
@@ -42,14 +43,10 @@ class Guardian:
 
     def __init__(self, robots, lock_wait_s: float = 3.0, start_timeout_s: float = 20.0):
         payload = pickle.dumps({"robots": list(robots), "owner": os.getpid(), "wait": lock_wait_s})
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[1])  # importable however we were
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "robotctl.guardian"],
+        self.proc = python_module(
+            "robotctl.guardian",
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
-            env=env,
             start_new_session=True,
         )
         self.pid = self.proc.pid

@@ -16,26 +16,18 @@ on end of input.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
+from robotctl.procs import python_module
 from teleop import errors
-
-_ROOT = Path(__file__).resolve().parent.parent
 
 
 class CommitWorker:
     def __init__(self):
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_ROOT), env.get("PYTHONPATH")) if p)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "teleop.commit_worker"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-            env=env,
+        self.proc = python_module(
+            "teleop.commit_worker", stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
         )
 
     def commit(self, root: Path, journal: Path, min_duration_s: float) -> dict:
