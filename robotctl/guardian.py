@@ -128,7 +128,10 @@ def _torque_off(cfg, port: str, wait_s: float) -> str:
 def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     stdin = sys.stdin.buffer
-    n = int.from_bytes(stdin.read(_LEN), "little")
+    head = stdin.read(_LEN)
+    if len(head) < _LEN:  # the owner went before it told us anything: nothing was armed
+        return 0
+    n = int.from_bytes(head, "little")
     job = pickle.loads(stdin.read(n))  # from our own parent, through a pipe only it holds
     sys.stdout.buffer.write(ARMED)
     sys.stdout.buffer.flush()

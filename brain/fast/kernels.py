@@ -172,8 +172,9 @@ def forward(MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
 
     Why time-major with the sequences inside: each 4-column slice of MT is then used by all
     B sequences while it is in L1 (MT does not fit there), and the tanh/exp calls run over
-    B x 70 and B x 14 values at once instead of B times over short vectors: 1.5x faster for
-    a training batch; a window (B = 1) runs the same loops as one sequence.
+    B x 80 and B x 14 values at once instead of B times over short vectors (with the
+    backward's like change the training epoch went 25.8 -> 20.1 ms, benchmarks/
+    bench_fast_ab.py); a window (B = 1) runs the same loops as one sequence.
     """
     B, T = A_mu.shape[0], A_mu.shape[1]
     D, Z, nx = glob[G_DTOT], glob[G_ZTOT], glob[G_NX]
