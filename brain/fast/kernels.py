@@ -11,9 +11,9 @@ axpys and the backward over M as axpys: unit-stride inner loops of a padded leng
 LLVM vectorises without horizontal reductions. Both passes go through time with all B
 sequences of a step together (stores are time-major): a slice of M then serves every
 sequence while it is in L1, the tanh/exp calls run over a step's whole batch, and the
-short per-latent loops over one layer's units run 4 sequences at a time. In the backward,
-`row_cols` bounds skip the zero blocks of M (the forward stays dense: its zero blocks do
-not line up by column).
+short per-latent loops over one layer's units run 4 sequences at a time. (Skipping M's
+zero blocks in the backward with per-row column bounds cut its multiply-adds by a third and
+measured no faster: 1.00x side by side; the dense loops were 1.03x faster.)
 
 Backward, per step t going back in time (g* = dF/d*), D units with 1/tau per unit:
     g_rows(t) = [gpre_{t+1}, gprior_{t+1}, dX_t]           dX_t = 2 r_t (X_t - Xbar_t)
@@ -125,35 +125,6 @@ def unfuse_grad(dM, dc, dWz, lay, glob, G):
         G[obo + k] += dc[ro + k]
         for i in range(d0):
             G[owo + k * d0 + i] += dM[ro + k, i]
-
-
-@njit(**_JIT)
-def row_cols(lay, glob, Rp):
-    """(Rp // 4, 2) int64: for each block of 4 rows of M, the columns [lo, hi) outside
-    which all 4 rows are zero (rounded out to multiples of 4; [0, 0) for padding blocks).
-    A recurrent row of layer l reads the state slice [lo_l, hi_l) (d of layers l-1, l, l+1),
-    a prior row layer l's own d, an output row d^0: the backward's matvec and weight-gradient
-    update skip the rest, ~1/3 of M for the paper's network."""
-    D, Z, nx = glob[G_DTOT], glob[G_ZTOT], glob[G_NX]
-    lo, hi = np.full(Rp, 1 << 30), np.zeros(Rp, dtype=np.int64)
-    for l in range(lay.shape[0]):
-        dl, zl, doff, zoff = lay[l, L_D], lay[l, L_Z], lay[l, L_DOFF], lay[l, L_ZOFF]
-        for i in range(doff, doff + dl):
-            lo[i], hi[i] = lay[l, L_LO], lay[l, L_HI]
-        for j in range(zl):
-            for r in (D + zoff + j, D + Z + zoff + j):
-                lo[r], hi[r] = doff, doff + dl
-    for k in range(nx):
-        lo[D + 2 * Z + k], hi[D + 2 * Z + k] = 0, lay[0, L_D]
-    out = np.zeros((Rp // 4, 2), dtype=np.int64)
-    for blk in range(Rp // 4):
-        a, e = 1 << 30, 0
-        for r in range(4 * blk, 4 * blk + 4):
-            if hi[r] > 0:
-                a, e = min(a, lo[r]), max(e, hi[r])
-        if e > 0:
-            out[blk, 0], out[blk, 1] = a // 4 * 4, (e + 3) // 4 * 4
-    return out
 
 
 @njit(**_JIT)
@@ -270,11 +241,10 @@ def forward(MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
 
 
 @njit(**_JIT)
-def backward(M, Wz, rc, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, rec_w,
+def backward(M, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, rec_w,
              d_init, Ds, Zs, MQ, SQ, MP, RHO, Xp, dM, dc, dWz, gA_mu, gA_ls, G, GD,
              carry):  # fmt: skip
-    """BPTT through the pass `forward` stored (time-major stores, as there); rc = row_cols of
-    M. Writes gA_mu,
+    """BPTT through the pass `forward` stored (time-major stores, as there). Writes gA_mu,
     gA_ls (B, T, Z) and adds the fused weight gradients into dM (Rp, Kp), dc (Rp,), dWz
     (Z, Kp) (caller zeroes them); empty dM (0 rows) skips every weight gradient (frozen
     weights, inference). G (B, Rp), GD, carry (B, Kp) are scratch (only the small GZ is
@@ -284,6 +254,7 @@ def backward(M, Wz, rc, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, 
     4 sequences at a time (4 FMAs per load/store of dM)."""
     B, T = A_mu.shape[0], A_mu.shape[1]
     D, Z, nx = glob[G_DTOT], glob[G_ZTOT], glob[G_NX]
+    Kp = M.shape[1]
     want_w = dM.shape[0] > 0  # a runtime flag, not a literal: one compiled specialisation
     ro = D + 2 * Z
     rq = (ro + nx + 3) // 4 * 4  # <= Rp; padding rows of G stay zero
@@ -300,38 +271,32 @@ def backward(M, Wz, rc, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, 
                 for r in range(rq):
                     dc[r] += G[b, r]
             b0 = 0
-            # (outside rc's bounds dM collects products with zero weights: unfuse drops them)
-            # Bounded loops index slices from 0: an index numba cannot prove >= 0 gets a
-            # negative-index check that stops LLVM vectorising (2x slower).
             while b0 + 4 <= B:
+                s0, s1, s2, s3 = dt[b0], dt[b0 + 1], dt[b0 + 2], dt[b0 + 3]
                 for r in range(rq):
-                    klo, khi = rc[r >> 2, 0], rc[r >> 2, 1]
                     g0, g1, g2, g3 = G[b0, r], G[b0 + 1, r], G[b0 + 2, r], G[b0 + 3, r]
-                    s0, s1 = dt[b0, klo:khi], dt[b0 + 1, klo:khi]
-                    s2, s3 = dt[b0 + 2, klo:khi], dt[b0 + 3, klo:khi]
-                    dr = dM[r, klo:khi]
-                    for k in range(khi - klo):
+                    dr = dM[r]
+                    for k in range(Kp):
                         dr[k] += g0 * s0[k] + g1 * s1[k] + g2 * s2[k] + g3 * s3[k]
                 b0 += 4
             for b in range(b0, B):  # the last B mod 4 sequences, one at a time
+                sb = dt[b]
                 for r in range(rq):
-                    klo, khi = rc[r >> 2, 0], rc[r >> 2, 1]
                     gr = G[b, r]
-                    sb, dr = dt[b, klo:khi], dM[r, klo:khi]
-                    for k in range(khi - klo):
+                    dr = dM[r]
+                    for k in range(Kp):
                         dr[k] += gr * sb[k]
         if t < 0:
             break
         GD[:] = 0.0
         for r in range(0, rq, 4):  # 4 rows per pass, as in forward
-            klo, khi = rc[r >> 2, 0], rc[r >> 2, 1]
-            m0, m1, m2, m3 = M[r, klo:khi], M[r + 1, klo:khi], M[r + 2, klo:khi], M[r + 3, klo:khi]
+            m0, m1, m2, m3 = M[r], M[r + 1], M[r + 2], M[r + 3]
             for b in range(B):
                 g0, g1, g2, g3 = G[b, r], G[b, r + 1], G[b, r + 2], G[b, r + 3]
                 if g0 == 0.0 and g1 == 0.0 and g2 == 0.0 and g3 == 0.0:
                     continue  # e.g. unobserved output dims
-                gdb = GD[b, klo:khi]
-                for k in range(khi - klo):
+                gdb = GD[b]
+                for k in range(Kp):
                     gdb[k] += g0 * m0[k] + g1 * m1[k] + g2 * m2[k] + g3 * m3[k]
         for b in range(B):
             gb, gdb, cb, db = G[b], GD[b], carry[b], dt[b]

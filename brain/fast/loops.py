@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from brain.fast.kernels import _JIT, adam, backward, forward, fuse, row_cols, unfuse_grad
+from brain.fast.kernels import _JIT, adam, backward, forward, fuse, unfuse_grad
 from brain.fast.layout import G_DTOT, G_NX, G_ZTOT, PAD
 
 
@@ -59,9 +59,8 @@ def loss_grad(
         MT, c, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, A_ls, eps,
         X_tgt, rec_w, d_init, h_init, Ds, Hs, Zs, MQ, SQ, MP, RHO, Xp, y, klq, tmp, ib, fb,
     )  # fmt: skip
-    rc = row_cols(lay, glob, M.shape[0])
     backward(
-        M, Wz, rc, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, rec_w,
+        M, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, rec_w,
         d_init, Ds, Zs, MQ, SQ, MP, RHO, Xp, dM, dc, dWz, gA_mu, gA_ls, g, gd, carry,
     )  # fmt: skip
     G[:] = 0.0
@@ -85,7 +84,6 @@ def infer(
     y, g, gd, carry = vec
     tmp, ib, fb = vm
     fuse(theta, lay, glob, M, MT, c, Wz)
-    rc = row_cols(lay, glob, M.shape[0])
     no_dM, no_dWz = np.zeros((0, 0)), np.zeros((0, 0))
     n = A_mu.size
     gA_mu, gA_ls = np.zeros(A_mu.shape), np.zeros(A_mu.shape)
@@ -103,7 +101,7 @@ def infer(
         Fs[it] = rec + klq.sum()
         # weights frozen: the empty dM skips every weight gradient
         backward(
-            M, Wz, rc, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps[it], X_tgt,
+            M, Wz, glob, zrows, tiu, kw_first, kw, prior_first, A_mu, eps[it], X_tgt,
             rec_w, d_init, Ds, Zs, MQ, SQ, MP, RHO, Xp, no_dM, dc, no_dWz, gA_mu, gA_ls, g,
             gd, carry,
         )  # fmt: skip
@@ -145,7 +143,6 @@ def train_epoch(
     tmp, ib, fb = vm
     zero, gA_mu, gA_ls, G = extra  # zero: h_0 = d_0 = 0 of every sequence
     n = A_mu[0].size
-    rc = row_cols(lay, glob, M.shape[0])
     for q in range(N):
         fuse(theta[q], lay, glob, M, MT, c, Wz)
         klq_out[q] = 0.0
@@ -158,7 +155,7 @@ def train_epoch(
         dc[:] = 0.0
         dWz[:] = 0.0
         backward(
-            M, Wz, rc, glob, zrows, tiu[q], kw_first[q], kw[q], prior_first, A_mu[q], eps[q],
+            M, Wz, glob, zrows, tiu[q], kw_first[q], kw[q], prior_first, A_mu[q], eps[q],
             X_tgt[q], rec_w[q], zero, Ds, Zs, MQ, SQ, MP, RHO, Xp, dM, dc, dWz, gA_mu,
             gA_ls, g, gd, carry,
         )  # fmt: skip
