@@ -49,7 +49,6 @@ class Guardian:
             stdout=subprocess.PIPE,
             start_new_session=True,
         )
-        self.pid = self.proc.pid
         try:
             self.proc.stdin.write(len(payload).to_bytes(_LEN, "little") + payload)
             self.proc.stdin.flush()

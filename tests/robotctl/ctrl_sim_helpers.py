@@ -29,6 +29,15 @@ def settle(sim, robot: str = ROBOT, timeout: float = 5.0) -> None:
         time.sleep(0.2)
 
 
+def torques(sim, robot: str = ROBOT) -> dict[str, bool]:
+    """Each servo's torque-enable as the simulator has it."""
+    return {n: s["torque_on"] for n, s in sim.servo_state(robot).items()}
+
+
+def torque_any(sim, robot: str = ROBOT) -> bool:
+    return any(torques(sim, robot).values())
+
+
 # Status-packet timeout margin for the tests' buses: the simulator shares a loaded 2-core
 # machine with the test process and answers a few ms late at times; the bus default (3 ms)
 # then turns start-up pings into timeouts. The controller's own deadlines are unchanged.

@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ctrl_sim_helpers import BUS_MARGIN_S, ROBOT, check_log_safe, controller, settle
+from ctrl_sim_helpers import (
+    BUS_MARGIN_S,
+    ROBOT,
+    check_log_safe,
+    controller,
+    settle,
+    torque_any,
+)
 
 from robotctl.config import JOINT_NAMES, load_robot_config
 from robotctl.errors import BusError
@@ -32,10 +39,6 @@ def _cli(*args, timeout=60):
     return res
 
 
-def _torque_any(sim):
-    return any(s["torque_on"] for s in sim.servo_state(ROBOT).values())
-
-
 def test_hold_then_torque_off_commands(make_sim, tmp_path):
     sim = make_sim(stepped=False)
     settle(sim)
@@ -54,10 +57,10 @@ def test_hold_then_torque_off_commands(make_sim, tmp_path):
     res = _cli("runlog", str(tmp_path / "log" / f"{ROBOT}.parquet"))
     assert res.returncode == 0 and f"robot {ROBOT}" in res.stdout and "HOLD" in res.stdout
     assert res.stdout.count("tracking RMS") == 6
-    assert not _torque_any(sim)  # hold ends with torque off
+    assert not torque_any(sim)  # hold ends with torque off
     # torque off on a bus where torque is on: switch it on through a controller first.
     with controller(sim, tmp_path / "c", safety=SafetySettings(producer_timeout_s=None)) as c1:
-        assert _torque_any(sim)
+        assert torque_any(sim)
         # A second controller for the same robot is refused at the bus's port lock, and
         # leaves the first one's producer socket alone.
         with pytest.raises(BusError):
@@ -88,7 +91,7 @@ def test_estop_by_command_turns_torque_off_within_a_cycle(make_sim, tmp_path):
         summary = ctrl.run(duration=30.0)
         took = time.monotonic() - t0
         timer.cancel()
-        assert not _torque_any(sim)
+        assert not torque_any(sim)
     r = summary["robots"][ROBOT]
     assert r["state"] == "TORQUE_OFF" and summary["estop"] == "operator e-stop"
     assert any("operator e-stop -> torque off" in e for e in r["events"])

@@ -10,14 +10,10 @@ import time
 from pathlib import Path
 
 import pytest
-from ctrl_sim_helpers import BUS_MARGIN_S, ROBOT, controller, settle
+from ctrl_sim_helpers import BUS_MARGIN_S, ROBOT, controller, settle, torque_any
 
 pytestmark = pytest.mark.timeout(120)
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _torque_any(sim) -> bool:
-    return any(s["torque_on"] for s in sim.servo_state(ROBOT).values())
 
 
 def _wait(cond, timeout: float, what: str) -> None:
@@ -62,12 +58,12 @@ def test_kill_9_of_the_controller_turns_torque_off(make_sim):
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     guardian = None
     try:
-        _wait(lambda: _torque_any(sim) or proc.poll() is not None, 60, "torque on")
+        _wait(lambda: torque_any(sim) or proc.poll() is not None, 60, "torque on")
         assert proc.poll() is None, proc.stderr.read().decode()
         guardian = _guardian_of(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)  # no handler, no atexit, no finally runs
         proc.wait(10)
-        _wait(lambda: not _torque_any(sim), 10, "torque off after kill -9")
+        _wait(lambda: not torque_any(sim), 10, "torque off after kill -9")
         _wait(lambda: _gone(guardian), 10, "the guardian's exit")
         err = proc.stderr.read().decode()  # the guardian shares the controller's stderr
         assert f"process {proc.pid} ended without stopping its controller" in err, err
@@ -86,10 +82,10 @@ def test_a_clean_stop_disarms_the_guardian(make_sim, tmp_path):
     c.start()
     g = c.guardian
     assert g is not None and g.proc.poll() is None  # armed while the controller runs
-    assert _torque_any(sim)
+    assert torque_any(sim)
     c.stop()
     assert g.proc.returncode == 0  # told DONE: did nothing, said nothing
-    assert c.guardian is None and not _torque_any(sim)
+    assert c.guardian is None and not torque_any(sim)
     assert c.stop_problems == []
 
 

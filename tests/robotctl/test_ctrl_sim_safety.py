@@ -24,6 +24,7 @@ from ctrl_sim_helpers import (
     first_index,
     lead_in,
     settle,
+    torques,
 )
 
 from robotctl.buffer_ipc import BufferProducer, ProducerError
@@ -33,10 +34,6 @@ from robotctl.trajectory_file import save_trajectory
 
 pytestmark = pytest.mark.timeout(120)
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _torques(sim, robot=ROBOT):
-    return {n: s["torque_on"] for n, s in sim.servo_state(robot).items()}
 
 
 def _go_to_mid(ctrl):
@@ -56,7 +53,7 @@ def test_underrun_holds_then_producer_watchdog_turns_torque_off(make_sim, tmp_pa
         t_end = _go_to_mid(ctrl)
         summary = ctrl.run(duration=(t_end - time.monotonic()) + 3.0)
         assert summary["robots"][ROBOT]["state"] == "TORQUE_OFF"
-        assert not any(_torques(sim).values())
+        assert not any(torques(sim).values())
     log = check_log_safe(tmp_path / "log" / f"{ROBOT}.parquet", cfg)
     i_under = first_index(log["buffer_state"] == 2)
     i_off = first_index(log["state"] == int(CtrlState.TORQUE_OFF))
@@ -108,7 +105,7 @@ def test_stale_producer_in_another_process(make_sim, tmp_path):
         with controller(sim, tmp_path, safety=safety) as ctrl:
             assert ctrl.robot(ROBOT).endpoint.path == sock
             summary = ctrl.run(duration=10.0)
-            assert not any(_torques(sim).values())
+            assert not any(torques(sim).values())
     finally:
         p.kill()
         p.join()
@@ -198,7 +195,7 @@ def test_sigterm_mid_motion_turns_torque_off(make_sim, tmp_path):
     try:
         # Mid-motion: wait until the arm is moving under control.
         t_end = time.monotonic() + 30
-        while not any(_torques(sim).values()):
+        while not any(torques(sim).values()):
             assert proc.poll() is None, proc.stdout.read()
             assert time.monotonic() < t_end, "robotctl run never turned torque on"
             time.sleep(0.05)
@@ -207,12 +204,12 @@ def test_sigterm_mid_motion_turns_torque_off(make_sim, tmp_path):
             assert time.monotonic() < t_end, "the arm never moved"
             time.sleep(0.05)
         time.sleep(0.5)  # well into the motion
-        assert any(_torques(sim).values())
+        assert any(torques(sim).values())
         t_sig = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         # Torque must be off within one cycle of the signal being handled; allow the
         # interpreter's signal delivery and the RPC to the simulator some slack.
-        while any(_torques(sim).values()):
+        while any(torques(sim).values()):
             assert time.monotonic() - t_sig < 1.0, "torque still on 1 s after SIGTERM"
             time.sleep(0.005)
         t_off = time.monotonic() - t_sig
@@ -263,7 +260,7 @@ def test_start_outside_limits_refused_and_loop_failure_turns_torque_off(make_sim
     ctrl = controller(sim, tmp_path / "a", cfg=bad)
     with pytest.raises(LimitError, match=r"servo 3 \(r_shoulder_roll\) at -4\d\.\d deg"):
         ctrl.start()
-    assert not any(_torques(sim).values())
+    assert not any(torques(sim).values())
 
     calls = []
 
@@ -279,6 +276,6 @@ def test_start_outside_limits_refused_and_loop_failure_turns_torque_off(make_sim
             ctrl.run(duration=10.0, until=until)
         r = ctrl.robot(ROBOT)
         assert r.state == CtrlState.TORQUE_OFF
-        assert not any(_torques(sim).values())  # already off, before stop()/__exit__
+        assert not any(torques(sim).values())  # already off, before stop()/__exit__
         assert "loop failed (RuntimeError: a failing hook) -> torque off" in r.events[-1][1]
     check_log_safe(tmp_path / "b" / "log" / f"{ROBOT}.parquet", cfg)
