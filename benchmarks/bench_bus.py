@@ -5,7 +5,7 @@ Runs side by side, alternating blocks on the same port:
   baseline   stock dynamixel-sdk 4.1.0: PortHandler (16 ms LATENCY_TIMER timeouts, busy
              polling), GroupSyncWrite, GroupBulkRead.rxPacket (its txPacket is broken for
              Protocol 1.0, so the request goes out through bulkReadTx directly);
-  candidate  robotctl.bus.Op2Bus.read_state() + write_goals().
+  candidate  robotctl.bus.op2_bus.Op2Bus.read_state() + write_goals().
 Cycles run back to back; a cycle is start-to-start, so the previous sync write's wire time
 is inside it. Prints median and p99 of each beside the wire-time lower bound computed from
 the packet sizes (instruction + status bytes x 10 bit times + return delays), the ratios,
@@ -39,11 +39,11 @@ from dynamixel_sdk import (  # noqa: E402
 )
 
 from hil_sim import SimConfig, Simulator  # noqa: E402
-from robotctl.bus import STATE_ADDRESS, STATE_LENGTH, Op2Bus  # noqa: E402
-from robotctl.bus_devices import set_power as cm_set_power  # noqa: E402
-from robotctl.bus_link import DxlLink  # noqa: E402
-from robotctl.config import load_robot_config  # noqa: E402
-from robotctl.control_table import MX28, POWER_ON_DELAY_S  # noqa: E402
+from robotctl.bus.devices import set_power as cm_set_power  # noqa: E402
+from robotctl.bus.link import DxlLink  # noqa: E402
+from robotctl.bus.op2_bus import STATE_ADDRESS, STATE_LENGTH, Op2Bus  # noqa: E402
+from robotctl.robot.config import load_robot_config  # noqa: E402
+from robotctl.robot.control_table import MX28, POWER_ON_DELAY_S  # noqa: E402
 
 ROBOT = "op2_1"
 # Protocol 1.0 framing: FF FF ID LEN INST/ERR ... CHK

@@ -31,10 +31,10 @@ import time
 import numpy as np
 from stall_probe import StallProbe, attribute, stall_table
 
-from robotctl.buffer_ipc import BufferProducer, ProducerError
-from robotctl.config import load_robot_config
-from robotctl.controller import Controller, ControllerSettings
-from robotctl.safety import SafetySettings
+from robotctl.buffer.ipc import BufferProducer, ProducerError
+from robotctl.control.controller import Controller, ControllerSettings
+from robotctl.control.safety import SafetySettings
+from robotctl.robot.config import load_robot_config
 
 ROBOTS = ("op2_1", "op2_2")
 

@@ -50,8 +50,8 @@ def frame(i: int) -> dict:
 def bench_loop(phase: float, rounds: int) -> None:
     from hil_sim import SimConfig, Simulator
     from hil_sim.operator import ScriptedOperator
-    from robotctl.config import load_robot_config
-    from robotctl.safety import SafetySettings
+    from robotctl.control.safety import SafetySettings
+    from robotctl.robot.config import load_robot_config
     from teleop.recorder import Recorder, RecordSettings
 
     robot, master = load_robot_config("op2_1"), load_robot_config("master")

@@ -1,8 +1,8 @@
 """Synthetic P-FSM training data that needs no robot: three primitives A, B, C with noise.
 
 Each primitive is STEPS_PER_PRIMITIVE (40) brain steps of the six arm joints (rad, in
-robotctl.config.JOINT_NAMES order) plus the four X^ex dims (m): the view of a partner
-mirroring the posture, through the OP2 forward kinematics (robotctl.kinematics, pure
+robotctl.robot.config.JOINT_NAMES order) plus the four X^ex dims (m): the view of a partner
+mirroring the posture, through the OP2 forward kinematics (robotctl.robot.kinematics, pure
 geometry: no bus code). Primitives are smooth, start and end at a common home posture (so any
 chain of them is smooth) and stay inside the OP2 configs' joint limits. A probabilistic
 finite-state machine composes them: after A comes B with probability p_B (else C), after B or
@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from robotctl.kinematics import mirrored_partner_view
+from robotctl.robot.kinematics import mirrored_partner_view
 
 PRIMITIVES = ("A", "B", "C")
 STEPS_PER_PRIMITIVE = 40
 N_JOINTS = 6
 N_X = 10
-# Joint signs mirror between the arms (robotctl.config): the same motion of both arms is
+# Joint signs mirror between the arms (robotctl.robot.config): the same motion of both arms is
 # (+v, -v). Home (rad): both arms slightly forward and out, elbows bent forward.
 HOME = np.array([0.2, -0.2, 0.1, -0.1, 0.4, -0.4])
 

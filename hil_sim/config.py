@@ -1,4 +1,4 @@
-"""Simulator config (configs/sim.toml): which robots, where, the motor/thermal model, faults.
+"""Simulator config (hil_sim/configs/sim.toml): robots, placement, motor/thermal model, faults.
 
 Validated like the robot configs: a bad file is refused with a ConfigError naming the file,
 the key and the problem. Values are SI (metres, seconds, volts, N*m) except where a key's
@@ -13,10 +13,10 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from robotctl.config import JOINT_NAMES, RobotConfig, load_robot_config, resolve_config_path
 from robotctl.errors import ConfigError
+from robotctl.robot.config import JOINT_NAMES, RobotConfig, load_robot_config, resolve_config_path
 
-DEFAULT_SIM_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
+DEFAULT_SIM_CONFIG = Path(__file__).resolve().parent / "configs" / "sim.toml"
 
 
 @dataclass(frozen=True)

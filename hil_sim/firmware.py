@@ -1,6 +1,6 @@
 """MX-28 and CM-730/740 firmware: control-table memory and what reads and writes do to it.
 
-The layout is robotctl.control_table's (MX28, CM730), never redefined here. Choices where
+The layout is robotctl.robot.control_table's (MX28, CM730), never redefined here. Choices where
 the e-manual is silent (each tested in tests/hil_sim). Protocol 1.0 defines RANGE as "a
 command out of the range for use" and INSTRUCTION as an undefined instruction (or ACTION
 without REG_WRITE), so every refused address/value/length of a known instruction is RANGE:
@@ -21,7 +21,7 @@ import math
 import struct
 
 from hil_sim.motor import COUNTS_PER_RAD, ServoBank
-from robotctl.control_table import (
+from robotctl.robot.control_table import (
     CM730,
     CM730_TABLE_SIZE,
     MX28,

@@ -1,7 +1,7 @@
 """The OP2 upper body (and the master controller) as URDF, generated from ArmGeometry.
 
-The chain is exactly the one documented in robotctl/kinematics.py (and the axis convention
-at the top of robotctl/config.py), so PyBullet's link frames agree with robotctl's forward
+The chain is exactly the one documented in robotctl/robot/kinematics.py (and the axis convention
+at the top of robotctl/robot/config.py), so PyBullet's link frames agree with robotctl's forward
 kinematics:
 
     torso --[x_shoulder_pitch: T(shoulder_pitch), axis -y (r) / +y (l)]--> x_shoulder
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 
-from robotctl.config import RobotConfig
+from robotctl.robot.config import RobotConfig
 
 SIDES = ("r", "l")
 LINKS = ("torso",) + tuple(

@@ -7,7 +7,7 @@ servos at 1 kHz well inside one core.
 Position controller (the MX-28's, in its own units):
     e   = setpoint - present position                 [encoder counts]
     u   = Kp*e + Ki*integral(e dt) + Kd*de/dt         [PWM units; +-1023 = full duty cycle]
-    Kp = P/8, Ki = I*1000/2048, Kd = D*4/1000          (robotctl.control_table)
+    Kp = P/8, Ki = I*1000/2048, Kd = D*4/1000          (robotctl.robot.control_table)
 so with the default P = 32 an error of 256 counts (22.5 deg) saturates the output. u (plus
 punch) is clipped to min(torque limit, max torque)/1023 of full duty. The duty cycle drives a
 DC motor with back-EMF, expressed at the gearbox output:
@@ -35,8 +35,8 @@ import numpy as np
 from numba import njit
 
 from hil_sim.config import SimConfig
-from robotctl.bus_codec import COUNTS_PER_RAD  # the one place counts meet radians
-from robotctl.control_table import CENTER_COUNT, COUNTS_PER_REV, SPEED_RPM_PER_UNIT, ErrorBit
+from robotctl.bus.codec import COUNTS_PER_RAD  # the one place counts meet radians
+from robotctl.robot.control_table import CENTER_COUNT, COUNTS_PER_REV, SPEED_RPM_PER_UNIT, ErrorBit
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 ACCEL_RAD_S2_PER_UNIT = math.radians(8.583)  # goal acceleration register (MX-28)
@@ -54,7 +54,7 @@ class ServoBank:
         self.omega_nl = m.no_load_rpm * RPM_TO_RAD_S
         self.th = th
         z = np.zeros
-        # Mounting: servo angle = direction * q + offset (robotctl.config convention).
+        # Mounting: servo angle = direction * q + offset (robotctl.robot.config convention).
         self.direction = np.ones(n)
         self.offset = z(n)
         # Registers (decoded).

@@ -4,7 +4,7 @@ The operator's hand pushes the master's joints (`Simulator.hand`, a compliant PD
 the physics, so the master moves like an arm being guided, not teleported). Each primitive
 starts and ends at HOME and is a chain of keyframes joined by minimum-jerk segments, in
 *anatomical* joint terms (forward, outward, flexion positive on both arms; `to_posture` maps
-them to joint angles, whose signs differ between the arms, see robotctl.kinematics):
+them to joint angles, whose signs differ between the arms, see robotctl.robot.kinematics):
 
     A  both arms raised forward together, elbows stretching       (symmetric, slow)
     B  right arm out to the side, waving twice at the elbow       (right arm only)
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robotctl.config import JOINT_NAMES
+from robotctl.robot.config import JOINT_NAMES
 
 # Anatomical sign of each joint: +1 where positive q is forward / outward / flexion.
 _SIGN = np.array([1.0 if n.startswith("r_") else -1.0 for n in JOINT_NAMES])

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from robotctl.control_table import BROADCAST_ID, ErrorBit, Instruction
+from robotctl.robot.control_table import BROADCAST_ID, ErrorBit, Instruction
 
 _INSTR = int(ErrorBit.INSTRUCTION)
 _CHECKSUM = int(ErrorBit.CHECKSUM)

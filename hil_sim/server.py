@@ -25,8 +25,8 @@ from hil_sim.firmware import MX28Servo, SubController
 from hil_sim.motor import ServoBank
 from hil_sim.protocol import Bus
 from hil_sim.world import World
-from robotctl.config import JOINT_NAMES
-from robotctl.control_table import CM730, POWER_ON_DELAY_S
+from robotctl.robot.config import JOINT_NAMES
+from robotctl.robot.control_table import CM730, POWER_ON_DELAY_S
 
 SPIN_S = 100e-6  # busy-wait this close to a due status packet instead of trusting select
 IDLE_S = 0.01  # longest sleep: stalled-packet checks and RPC stay responsive

@@ -18,8 +18,8 @@ import pybullet as pb
 
 from hil_sim.config import SimConfig
 from hil_sim.model import LINKS, robot_urdf
-from robotctl.config import JOINT_NAMES
 from robotctl.errors import ConfigError
+from robotctl.robot.config import JOINT_NAMES
 
 BRAKE_TORQUE_NM = 1000.0  # a blocked joint: far beyond the 2.5 N*m a servo can apply
 

@@ -11,8 +11,8 @@ primitive of the brain's training data in two steps:
    time-warped onto `steps` equally spaced points from the first to the last sample, so a
    slow and a fast demonstration of the same primitive line up step by step.
 
-X^pr is the six joint angles (radians, robotctl.config.JOINT_NAMES order) of the chosen
-source, by default the OP2's measured joints; X^ex is robotctl.kinematics.
+X^pr is the six joint angles (radians, robotctl.robot.config.JOINT_NAMES order) of the chosen
+source, by default the OP2's measured joints; X^ex is robotctl.robot.kinematics.
 mirrored_partner_view of X^pr (metres), computed after resampling so X^ex is exactly the
 kinematic image of X^pr at every step. An episode with fewer than `min_steps` brain-rate
 samples is refused: stretching it would invent motion that was never demonstrated.
@@ -24,8 +24,8 @@ import json
 
 import numpy as np
 
-from robotctl.config import JOINT_NAMES, ArmGeometry
-from robotctl.kinematics import XEX_NAMES, mirrored_partner_view
+from robotctl.robot.config import JOINT_NAMES, ArmGeometry
+from robotctl.robot.kinematics import XEX_NAMES, mirrored_partner_view
 from teleop.errors import EpisodeError
 
 BRAIN_HZ = 10.0

@@ -25,12 +25,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from robotctl.bus import Op2Bus
-from robotctl.config import RobotConfig
-from robotctl.controller import Controller, ControllerSettings
+from robotctl.bus.op2_bus import Op2Bus
+from robotctl.control.controller import Controller, ControllerSettings
+from robotctl.control.pacer import Ring
+from robotctl.control.safety import CtrlState, SafetySettings
 from robotctl.errors import ConfigError
-from robotctl.looptime import Ring
-from robotctl.safety import CtrlState, SafetySettings
+from robotctl.robot.config import RobotConfig
 from teleop.commit_worker import CommitWorker
 from teleop.dataset import Dataset, WriterLock
 from teleop.errors import EpisodeError, EpisodeTooShort, TeleopError

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from robotctl.config import JOINT_NAMES
+from robotctl.robot.config import JOINT_NAMES
 from teleop.errors import DatasetError
 
 LABELS = ("A", "B", "C")

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robotctl.config import JOINT_NAMES
-from robotctl.kinematics import XEX_NAMES
+from robotctl.robot.config import JOINT_NAMES
+from robotctl.robot.kinematics import XEX_NAMES
 from teleop.brainview import dataset_views
 from teleop.schema import LABELS
 

@@ -17,7 +17,7 @@ from brain.checkpoint import load_checkpoint
 from brain.data import load_sequences, save_sequences
 from brain.errors import DataError
 from brain.generate import load_generated
-from robotctl.cli import main
+from robotctl.cli.main import main
 
 REPO = Path(__file__).resolve().parents[2]
 LAYERS = "6:2:2,4:1:4"

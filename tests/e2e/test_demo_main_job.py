@@ -7,14 +7,14 @@ import sys
 import numpy as np
 import pytest
 
-from robotctl.config import load_robot_config
-from robotctl.runlog import read_run_log
+from robotctl.control.runlog import read_run_log
+from robotctl.robot.config import load_robot_config
 
 
 @pytest.mark.timeout(900)
 def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    cmd = [sys.executable, "-m", "robotctl.demo", "--out", str(out), "--episodes", "1",
+    cmd = [sys.executable, "-m", "robotctl.cli.demo", "--out", str(out), "--episodes", "1",
            "--epochs", "20", "--play-steps", "20"]  # fmt: skip
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=850)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
@@ -43,7 +43,7 @@ def test_demo_runs_end_to_end(tmp_path):
 def test_demo_refuses_existing_dataset(tmp_path):
     (tmp_path / "demos").mkdir()
     p = subprocess.run(
-        [sys.executable, "-m", "robotctl.demo", "--out", str(tmp_path)],
+        [sys.executable, "-m", "robotctl.cli.demo", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert p.returncode == 2

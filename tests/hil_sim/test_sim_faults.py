@@ -9,8 +9,8 @@ from sim_wire_helpers import OP2, packet, power_on
 
 from hil_sim import FaultSpec, SimConfig
 from hil_sim.config import parse_sim_config
-from robotctl.control_table import CM730, MX28, ErrorBit, Instruction
 from robotctl.errors import ConfigError
+from robotctl.robot.control_table import CM730, MX28, ErrorBit, Instruction
 
 PING, READ = Instruction.PING, Instruction.READ
 

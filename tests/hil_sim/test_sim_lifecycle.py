@@ -14,7 +14,7 @@ import pytest
 from sim_wire_helpers import OP2, RawPort
 
 from hil_sim import SimConfig, Simulator
-from robotctl.control_table import Instruction
+from robotctl.robot.control_table import Instruction
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -11,15 +11,15 @@ from sim_wire_helpers import OP2, power_on
 
 from hil_sim import SimConfig
 from hil_sim.config import ThermalModel
-from robotctl.config import load_robot_config
-from robotctl.control_table import MX28, ErrorBit, Instruction
+from robotctl.robot.config import load_robot_config
+from robotctl.robot.control_table import MX28, ErrorBit, Instruction
 
 READ, WRITE = Instruction.READ, Instruction.WRITE
 CFG = load_robot_config("op2_1")
 
 
 def counts_for(joint: str, q: float) -> int:
-    """Encoder value of joint angle q (rad) on op2_1 (robotctl.config's convention)."""
+    """Encoder value of joint angle q (rad) on op2_1 (robotctl.robot.config's convention)."""
     j = CFG.joint(joint)
     return round(2048 + (j.direction * q + j.offset) * 4096 / (2 * math.pi))
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 from sim_wire_helpers import OP2, packet, power_on
 
-from robotctl.control_table import CM730, MX28, ErrorBit, Instruction
+from robotctl.robot.control_table import CM730, MX28, ErrorBit, Instruction
 
 PING, READ, WRITE = Instruction.PING, Instruction.READ, Instruction.WRITE
 BCAST = 0xFE

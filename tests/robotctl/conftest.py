@@ -12,10 +12,10 @@ import time
 
 import pytest
 
-from robotctl.bus import Op2Bus
-from robotctl.bus_link import DxlLink
-from robotctl.config import load_robot_config
-from robotctl.control_table import CM_ID
+from robotctl.bus.link import DxlLink
+from robotctl.bus.op2_bus import Op2Bus
+from robotctl.robot.config import load_robot_config
+from robotctl.robot.control_table import CM_ID
 
 ROBOT = "op2_1"
 # Status-packet timeout margin and retries for tests on a loaded 2-core machine (the

@@ -6,11 +6,11 @@ import time
 
 import numpy as np
 
-from robotctl.bus import Op2Bus
-from robotctl.config import load_robot_config
-from robotctl.controller import Controller, ControllerSettings
-from robotctl.runlog import read_run_log
-from robotctl.safety import CtrlState, SafetySettings
+from robotctl.bus.op2_bus import Op2Bus
+from robotctl.control.controller import Controller, ControllerSettings
+from robotctl.control.runlog import read_run_log
+from robotctl.control.safety import CtrlState, SafetySettings
+from robotctl.robot.config import load_robot_config
 
 ROBOT = "op2_1"
 # A pose away from the hard stops with the arms raised forward: gravity loads the shoulders.

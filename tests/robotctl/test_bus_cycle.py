@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from robotctl.config import ServoGains
-from robotctl.control_table import MX28
 from robotctl.errors import LimitError
+from robotctl.robot.config import ServoGains
+from robotctl.robot.control_table import MX28
 
 DEG = math.pi / 180
 

@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from robotctl.control_table import MX28
 from robotctl.errors import BusCorrupt, BusError, BusTimeout
+from robotctl.robot.control_table import MX28
 
 DEG = math.pi / 180
 pytestmark = pytest.mark.timeout(120)  # hang guard

@@ -7,8 +7,8 @@ import os
 
 import pytest
 
-import robotctl.bus_port as bus_port
-from robotctl.bus_link import BusWarning, DxlLink, usb_latency_timer_ms
+import robotctl.bus.serial_port as bus_port
+from robotctl.bus.link import BusWarning, DxlLink, usb_latency_timer_ms
 from robotctl.errors import BusError
 
 

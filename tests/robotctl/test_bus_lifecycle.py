@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
-from robotctl.bus import Op2Bus
-from robotctl.bus_types import BusLifecycle
-from robotctl.control_table import CENTER_COUNT, COUNTS_PER_REV, MX28
+from robotctl.bus.op2_bus import Op2Bus
+from robotctl.bus.state import BusLifecycle
 from robotctl.errors import BusError, PortBusy, StateError
+from robotctl.robot.control_table import CENTER_COUNT, COUNTS_PER_REV, MX28
 
 
 def _sdk_read(port_path: str, dxl_id: int, item: MX28) -> int:
@@ -169,8 +169,8 @@ def test_status_return_level_2_confirms_writes(op2_config, make_bus):
 
 _FORGETFUL_SCRIPT = """
 import dataclasses, sys
-from robotctl.bus import Op2Bus
-from robotctl.config import load_robot_config
+from robotctl.bus.op2_bus import Op2Bus
+from robotctl.robot.config import load_robot_config
 cfg = dataclasses.replace(load_robot_config("op2_1"), retries=5)
 bus = Op2Bus(cfg, port=sys.argv[1], margin_s=0.05)
 bus.open()

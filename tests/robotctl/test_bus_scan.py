@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from robotctl.bus import Op2Bus
-from robotctl.bus_link import DxlLink
-from robotctl.cli import main
-from robotctl.control_table import CM_ID, MX28
+from robotctl.bus.link import DxlLink
+from robotctl.bus.op2_bus import Op2Bus
+from robotctl.cli.main import main
+from robotctl.cli.scan import parse_ids
 from robotctl.errors import BusTimeout, StateError
-from robotctl.scan import parse_ids
+from robotctl.robot.control_table import CM_ID, MX28
 
 pytestmark = pytest.mark.timeout(180)  # hang guard
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from robotctl.bus import Op2Bus
+from robotctl.bus.op2_bus import Op2Bus
 from robotctl.errors import BusError
 
 pytestmark = pytest.mark.timeout(120)  # hang guard

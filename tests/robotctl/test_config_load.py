@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from robotctl.config import JOINT_NAMES, load_robot_config
 from robotctl.errors import ConfigError
+from robotctl.robot.config import JOINT_NAMES, load_robot_config
 
 SHIPPED = ["op2_1", "op2_2", "master"]
 
@@ -32,7 +32,7 @@ def test_port_override():
 
 
 def _variant(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
-    text = (Path(__file__).parents[2] / "configs" / "op2_1.toml").read_text()
+    text = (Path(__file__).parents[2] / "robotctl" / "robot" / "configs" / "op2_1.toml").read_text()
     assert old in text, old
     p = tmp_path / "bad.toml"
     p.write_text(text.replace(old, new, count))
@@ -64,7 +64,7 @@ def test_bad_config_refused(tmp_path, old, new, key, problem):
 
 
 def test_missing_joint_refused(tmp_path):
-    text = (Path(__file__).parents[2] / "configs" / "op2_1.toml").read_text()
+    text = (Path(__file__).parents[2] / "robotctl" / "robot" / "configs" / "op2_1.toml").read_text()
     head, _, rest = text.partition('[[joints]]\nname = "l_elbow"')
     tail = rest[rest.index("[geometry]") :]
     p = tmp_path / "missing.toml"

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from robotctl.buffer import BufferState, ServoBuffer
-from robotctl.buffer_ipc import HEADER, BufferEndpoint, BufferProducer, ProducerError, encode
+from robotctl.buffer.ipc import HEADER, BufferEndpoint, BufferProducer, ProducerError, encode
+from robotctl.buffer.servo_buffer import BufferState, ServoBuffer
 
 J = 6
 DT = 0.008

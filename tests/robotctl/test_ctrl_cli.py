@@ -20,10 +20,10 @@ from ctrl_sim_helpers import (
     torque_any,
 )
 
-from robotctl.config import JOINT_NAMES, load_robot_config
+from robotctl.buffer.trajectory_file import TrajectoryFileError, load_trajectory, save_trajectory
+from robotctl.control.safety import SafetySettings
 from robotctl.errors import BusError
-from robotctl.safety import SafetySettings
-from robotctl.trajectory_file import TrajectoryFileError, load_trajectory, save_trajectory
+from robotctl.robot.config import JOINT_NAMES, load_robot_config
 
 pytestmark = pytest.mark.timeout(120)
 REPO = Path(__file__).resolve().parents[2]

@@ -3,7 +3,7 @@ after."""
 
 import os
 
-from robotctl.looptime import (
+from robotctl.control.pacer import (
     CPU_DMA_LATENCY,
     hold_cpu_awake,
     lock_memory,

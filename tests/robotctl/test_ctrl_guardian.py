@@ -43,7 +43,7 @@ def _gone(pid: int) -> bool:
 def _guardian_of(pid: int) -> int:
     for c in _children(pid):
         with open(f"/proc/{c}/cmdline", "rb") as f:
-            if b"robotctl.guardian" in f.read():
+            if b"robotctl.control.guardian" in f.read():
                 return c
     raise AssertionError(f"no guardian among the children of {pid}")
 

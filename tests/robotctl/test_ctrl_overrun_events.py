@@ -7,8 +7,8 @@ import time
 import pytest
 from ctrl_sim_helpers import ROBOT, controller
 
-from robotctl.looptime import LoopStats, deadlines_to_skip
-from robotctl.safety import SafetySettings
+from robotctl.control.pacer import LoopStats, deadlines_to_skip
+from robotctl.control.safety import SafetySettings
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -27,10 +27,10 @@ from ctrl_sim_helpers import (
     torques,
 )
 
-from robotctl.buffer_ipc import BufferProducer, ProducerError
-from robotctl.config import load_robot_config
-from robotctl.safety import CtrlState, SafetySettings
-from robotctl.trajectory_file import save_trajectory
+from robotctl.buffer.ipc import BufferProducer, ProducerError
+from robotctl.buffer.trajectory_file import save_trajectory
+from robotctl.control.safety import CtrlState, SafetySettings
+from robotctl.robot.config import load_robot_config
 
 pytestmark = pytest.mark.timeout(120)
 REPO = Path(__file__).resolve().parents[2]

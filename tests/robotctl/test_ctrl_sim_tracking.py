@@ -18,9 +18,9 @@ from ctrl_sim_helpers import (
     settle,
 )
 
-from robotctl.config import PidGains, load_robot_config
-from robotctl.runlog import read_run_log
-from robotctl.safety import SafetySettings
+from robotctl.control.runlog import read_run_log
+from robotctl.control.safety import SafetySettings
+from robotctl.robot.config import PidGains, load_robot_config
 
 pytestmark = pytest.mark.timeout(120)
 # The simulator shares this machine with the tests and can stall for a few hundred ms when
@@ -145,7 +145,7 @@ def test_two_robots_in_one_loop(make_sim, tmp_path):
     """Both OP2s on their own buses, cycled concurrently against one deadline."""
     from ctrl_sim_helpers import _bus
 
-    from robotctl.controller import Controller, ControllerSettings
+    from robotctl.control.controller import Controller, ControllerSettings
 
     sim = make_sim(stepped=False)
     settle(sim, "op2_1")

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from robotctl.config import PidGains, load_robot_config
-from robotctl.pid import JointPid
-from robotctl.runlog import RunLogWriter, read_run_log
-from robotctl.safety import CommandLimiter, EStop, SafetySettings, Watchdog, torque_off
+from robotctl.control.pid import JointPid
+from robotctl.control.runlog import RunLogWriter, read_run_log
+from robotctl.control.safety import CommandLimiter, EStop, SafetySettings, Watchdog, torque_off
+from robotctl.robot.config import PidGains, load_robot_config
 
 J = 6
 
@@ -168,7 +168,7 @@ def test_run_log_refuses_foreign_file(tmp_path):
 def test_controller_refuses_two_owners_of_a_port_and_mixed_rates(cfg):
     import dataclasses
 
-    from robotctl.controller import Controller
+    from robotctl.control.controller import Controller
     from robotctl.errors import ConfigError
 
     other = dataclasses.replace(load_robot_config("op2_2"), port=cfg.port)
@@ -184,7 +184,7 @@ def test_controller_refuses_two_owners_of_a_port_and_mixed_rates(cfg):
 
 
 def test_loop_stats_summary():
-    from robotctl.looptime import LoopStats
+    from robotctl.control.pacer import LoopStats
 
     st = LoopStats(0.008)
     for k in range(100):
@@ -200,7 +200,7 @@ def test_loop_stats_summary():
 _RUNLOG_CHILD = """
 import sys, time
 import numpy as np
-from robotctl.runlog import RunLogWriter
+from robotctl.control.runlog import RunLogWriter
 w = RunLogWriter(sys.argv[1], 6, {"robot": {"name": "child"}}, rows_per_group=50)
 i, seen = 0, -1
 while True:
@@ -246,7 +246,7 @@ def test_run_log_survives_kill9_up_to_the_last_block(tmp_path, capsys):
     np.testing.assert_array_equal(log["command"][:, 5], np.arange(len(log)))
     import argparse
 
-    from robotctl.control_cli import cmd_runlog
+    from robotctl.cli.control import cmd_runlog
 
     assert cmd_runlog(argparse.Namespace(path=str(path))) == 0  # `robotctl runlog` reads it
     assert "read from its parts" in capsys.readouterr().out
@@ -261,7 +261,7 @@ def test_run_log_survives_kill9_up_to_the_last_block(tmp_path, capsys):
 
 
 def test_overrun_serves_a_barely_missed_deadline_late_and_skips_the_rest():
-    from robotctl.looptime import deadlines_to_skip
+    from robotctl.control.pacer import deadlines_to_skip
 
     p = 0.008
     assert deadlines_to_skip(0.0001, p, 0.5) == 0  # 0.1 ms late: start now, not 8 ms later

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from teleop_helpers import demo_frames
 
-from robotctl.cli import main
+from robotctl.cli.main import main
 from teleop.brainview import episode_view
 from teleop.compose import compose
 from teleop.dataset import Dataset, WriterLock

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 from teleop_helpers import demo_frames
 
-from robotctl.kinematics import mirrored_partner_view
+from robotctl.robot.kinematics import mirrored_partner_view
 from teleop.brainview import dataset_views, episode_view, resample, time_normalise
 from teleop.dataset import Dataset
 from teleop.journal import JournalWriter, read_journal

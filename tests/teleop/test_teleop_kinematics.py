@@ -1,11 +1,11 @@
-"""robotctl.kinematics against PyBullet's link frames in the simulator, and the mirroring."""
+"""robotctl.robot.kinematics against PyBullet's link frames in the simulator, and the mirroring."""
 
 import numpy as np
 import pytest
 
 from hil_sim import SimConfig, Simulator
-from robotctl.config import JOINT_NAMES
-from robotctl.kinematics import (
+from robotctl.robot.config import JOINT_NAMES
+from robotctl.robot.kinematics import (
     arm_points,
     body_to_world,
     frontal_view,

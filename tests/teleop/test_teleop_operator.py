@@ -3,7 +3,7 @@
 import numpy as np
 
 from hil_sim.operator import HOME, LABELS, demonstration
-from robotctl.config import load_robot_config
+from robotctl.robot.config import load_robot_config
 
 
 def performances(label, n=40, seed=0, steps=200):

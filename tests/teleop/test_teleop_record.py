@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from hil_sim.operator import ScriptedOperator
-from robotctl.config import JOINT_NAMES, load_robot_config
-from robotctl.safety import SafetySettings
+from robotctl.cli.simrecord import record_with_scripted_operator
+from robotctl.control.safety import SafetySettings
+from robotctl.robot.config import JOINT_NAMES, load_robot_config
 from teleop.brainview import dataset_views
 from teleop.compose import compose_dataset
 from teleop.dataset import Dataset
@@ -20,7 +21,6 @@ from teleop.journal import read_journal
 from teleop.recorder import RecordSettings
 from teleop.schema import RECORD_SIZE
 from teleop.session import recover
-from teleop.simrecord import record_with_scripted_operator
 
 ROOT = Path(__file__).resolve().parents[2]
 J = {n: i for i, n in enumerate(JOINT_NAMES)}

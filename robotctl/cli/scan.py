@@ -12,11 +12,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 
-from robotctl.bus_devices import power_on_if_off, scan_servos, wait_until_answering
-from robotctl.bus_link import DxlLink
-from robotctl.control_table import CM_ID
+from robotctl.bus.devices import power_on_if_off, scan_servos, wait_until_answering
+from robotctl.bus.link import DxlLink
 from robotctl.errors import BusError, BusTimeout
 from robotctl.ports import resolve_port
+from robotctl.robot.control_table import CM_ID
 
 ALL_IDS = range(0, 253)
 

@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from robotctl.control_table import ErrorBit, describe_error
 from robotctl.errors import ConfigError
+from robotctl.robot.control_table import ErrorBit, describe_error
 
 
 class CtrlState(enum.IntEnum):

@@ -6,7 +6,7 @@ last goal with torque on for as long as they have power.
 The guardian is a small separate process that each Controller starts before it touches a bus.
 Its stdin is a pipe whose write end only the controller holds:
 
-    controller                                   guardian (python -m robotctl.guardian)
+    controller                                   guardian (python -m robotctl.control.guardian)
     start():  spawn, send the robots ----------> armed: blocks reading stdin
     stop():   torque off, close buses,
               write DONE, close ---------------> DONE then EOF: exit 0, nothing done
@@ -44,7 +44,7 @@ class Guardian:
     def __init__(self, robots, lock_wait_s: float = 3.0, start_timeout_s: float = 20.0):
         payload = pickle.dumps({"robots": list(robots), "owner": os.getpid(), "wait": lock_wait_s})
         self.proc = python_module(
-            "robotctl.guardian",
+            "robotctl.control.guardian",
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             start_new_session=True,
@@ -100,9 +100,9 @@ def _read_line(stream, timeout_s: float) -> bytes:
 
 
 def _torque_off(cfg, port: str, wait_s: float) -> str:
-    from robotctl.bus import Op2Bus
+    from robotctl.bus.op2_bus import Op2Bus
+    from robotctl.control.safety import torque_off
     from robotctl.errors import PortBusy, RobotctlError, StateError
-    from robotctl.safety import torque_off
 
     bus = Op2Bus(cfg, port)
     end = time.monotonic() + wait_s

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robotctl.buffer import ServoBuffer
+from robotctl.buffer.servo_buffer import ServoBuffer
 from robotctl.errors import RobotctlError
 
 MAGIC = b"RTRJ"

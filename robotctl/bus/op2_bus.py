@@ -19,7 +19,7 @@ Lifecycle (StateError when misused):
 - set_torque(True) needs a goal written since torque was last off (StateError otherwise): the
   servos hold their goal register across sessions, so torque on would jump to a stale goal.
 
-Joint convention (see robotctl.config): servo_angle = direction * q + offset; counts stay in
+Joint convention (see robotctl.robot.config): servo_angle = direction * q + offset; counts stay in
 here. Not for concurrent use from several threads without care: every public method holds
 one lock, so an e-stop thread's set_torque(False) waits for the cycle in flight.
 """
@@ -35,8 +35,8 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from robotctl.bus_codec import STATE_ADDRESS, STATE_LENGTH, JointCodec
-from robotctl.bus_devices import (
+from robotctl.bus.codec import STATE_ADDRESS, STATE_LENGTH, JointCodec
+from robotctl.bus.devices import (
     check_sub_controller,
     power_on_if_off,
     read_power,
@@ -44,13 +44,13 @@ from robotctl.bus_devices import (
     scan_servos,
     wait_until_answering,
 )
-from robotctl.bus_devices import set_power as cm_set_power
-from robotctl.bus_link import DxlLink
-from robotctl.bus_types import BusLifecycle, BusState, BusStats, ServoInfo, model_name
-from robotctl.config import RobotConfig, ServoGains
-from robotctl.control_table import MX28, MX28_MODEL_NUMBER
+from robotctl.bus.devices import set_power as cm_set_power
+from robotctl.bus.link import DxlLink
+from robotctl.bus.state import BusLifecycle, BusState, BusStats, ServoInfo, model_name
 from robotctl.errors import BusError, ConfigError, StateError
 from robotctl.ports import resolve_port
+from robotctl.robot.config import RobotConfig, ServoGains
+from robotctl.robot.control_table import MX28, MX28_MODEL_NUMBER
 
 __all__ = ["Op2Bus", "BusState", "BusStats", "ServoInfo", "STATE_ADDRESS", "STATE_LENGTH"]
 
@@ -76,7 +76,7 @@ class Op2Bus:
 
     def __init__(self, config: RobotConfig, port: str | None = None, margin_s: float | None = None):
         """`port` overrides config.port (a path or "sim:NAME"); `margin_s` overrides the
-        status-packet timeout margin (see robotctl.bus_link)."""
+        status-packet timeout margin (see robotctl.bus.link)."""
         self.config = config
         self.port_spec = port or config.port
         self.margin_s = margin_s

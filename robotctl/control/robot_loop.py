@@ -15,13 +15,11 @@ import time
 
 import numpy as np
 
-from robotctl.buffer import BufferState, ServoBuffer
-from robotctl.buffer_ipc import BufferEndpoint
-from robotctl.control_table import describe_error
-from robotctl.errors import BusError, LimitError, StateError
-from robotctl.pid import JointPid
-from robotctl.runlog import RunLogWriter
-from robotctl.safety import (
+from robotctl.buffer.ipc import BufferEndpoint
+from robotctl.buffer.servo_buffer import BufferState, ServoBuffer
+from robotctl.control.pid import JointPid
+from robotctl.control.runlog import RunLogWriter
+from robotctl.control.safety import (
     CommandLimiter,
     CtrlState,
     SafetySettings,
@@ -29,6 +27,8 @@ from robotctl.safety import (
     fault_report,
     torque_off,
 )
+from robotctl.errors import BusError, LimitError, StateError
+from robotctl.robot.control_table import describe_error
 
 log = logging.getLogger(__name__)
 

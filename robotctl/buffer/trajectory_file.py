@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robotctl.buffer import TrajectoryRejected, validate_trajectory
+from robotctl.buffer.servo_buffer import TrajectoryRejected, validate_trajectory
 from robotctl.errors import RobotctlError
 
 

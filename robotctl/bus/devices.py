@@ -8,9 +8,10 @@ from __future__ import annotations
 import time
 from collections.abc import Iterable
 
-from robotctl.bus_link import DxlLink
-from robotctl.bus_types import ServoInfo, is_sub_controller, model_name
-from robotctl.control_table import (
+from robotctl.bus.link import DxlLink
+from robotctl.bus.state import ServoInfo, is_sub_controller, model_name
+from robotctl.errors import BusError, BusTimeout
+from robotctl.robot.control_table import (
     CENTER_COUNT,
     CM730,
     COUNTS_PER_REV,
@@ -18,7 +19,6 @@ from robotctl.control_table import (
     POWER_ON_DELAY_S,
     VOLTAGE_V_PER_UNIT,
 )
-from robotctl.errors import BusError, BusTimeout
 
 # Models laid out like the MX-28 (12-bit position at 36, voltage 42, temperature 43).
 MX_FAMILY = {29, 30, 310, 320, 360}

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robotctl.control_table import ErrorBit, describe_error
+from robotctl.robot.control_table import ErrorBit, describe_error
 
 _ERROR_BITS = tuple((int(b), b.name) for b in ErrorBit)
 # Dynamixel model numbers (Protocol 1.0 register 0) that may turn up on an OP2's bus.

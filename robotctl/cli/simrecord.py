@@ -2,7 +2,7 @@
 
 This is what `robotctl teleop record --sim` runs, and the first step of a demo pipeline:
 
-    from teleop.simrecord import record_with_scripted_operator
+    from robotctl.cli.simrecord import record_with_scripted_operator
     record_with_scripted_operator("data/demos", load_robot_config("op2_1"),
                                   load_robot_config("master"), labels="ABC", episodes=5)
 """

@@ -1,7 +1,7 @@
 """One Protocol 1.0 serial link on dynamixel-sdk: open/lock, retries, flushing, typed errors.
 
 Every packet is built and parsed by dynamixel-sdk (PortHandler, PacketHandler(1.0),
-GroupSyncWrite, GroupBulkRead); robotctl.bus_port fixes the SDK's port timing and its
+GroupSyncWrite, GroupBulkRead); robotctl.bus.serial_port fixes the SDK's port timing and its
 Protocol 1.0 bulk read. This module maps COMM_* results and error bytes to typed errors
 (BusTimeout, BusCorrupt, PortBusy) and counters (BusStats), flushes input (clearPort +
 discarding bytes still arriving) after every failure, and retries as configured.
@@ -24,15 +24,15 @@ from dynamixel_sdk import (
 )
 from dynamixel_sdk.protocol1_packet_handler import PKT_ERROR, PKT_ID, PKT_LENGTH, PKT_PARAMETER0
 
-from robotctl.bus_port import (
+from robotctl.bus.serial_port import (
     MAX_RETURN_DELAY_S,
     LinkPortHandler,
     Protocol1BulkRead,
     usb_latency_timer_ms,
 )
-from robotctl.bus_types import BusStats
-from robotctl.control_table import ErrorBit
+from robotctl.bus.state import BusStats
 from robotctl.errors import BusCorrupt, BusError, BusTimeout, PortBusy
+from robotctl.robot.control_table import ErrorBit
 
 __all__ = [
     "DxlLink",

@@ -115,8 +115,8 @@ class _EnterKey:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from robotctl.config import load_robot_config
-    from robotctl.safety import SafetySettings
+    from robotctl.control.safety import SafetySettings
+    from robotctl.robot.config import load_robot_config
     from teleop.errors import EpisodeTooShort
     from teleop.recorder import Recorder, RecordSettings
     from teleop.session import MIN_DURATION_S
@@ -186,7 +186,7 @@ def _pending_hint(root) -> None:
 
 
 def _record_sim(args, labels, robot, master, settings) -> int:
-    from teleop.simrecord import record_with_scripted_operator
+    from robotctl.cli.simrecord import record_with_scripted_operator
 
     def report(item) -> None:
         if isinstance(item, str):

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from robotctl.config import PidGains
+from robotctl.robot.config import PidGains
 
 
 class JointPid:

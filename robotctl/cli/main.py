@@ -17,12 +17,12 @@ import sys
 from robotctl.errors import RobotctlError
 
 COMMAND_MODULES = (
-    "robotctl.demo",
-    "robotctl.scan",
-    "robotctl.control_cli",
-    "brain.cli",
-    "teleop.cli",
-    "hil_sim.cli",
+    "robotctl.cli.demo",
+    "robotctl.cli.scan",
+    "robotctl.cli.control",
+    "robotctl.cli.brain",
+    "robotctl.cli.teleop",
+    "robotctl.cli.sim",
 )
 
 

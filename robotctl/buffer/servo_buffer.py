@@ -18,7 +18,7 @@ samples the buffer at servo rate:
   counted by reason and logged; the current output is untouched; so is a trajectory beyond
   MAX_LAYERS waiting to start (a producer flooding the future).
 
-The cross-process producer side lives in robotctl/buffer_ipc.py (BufferProducer).
+The cross-process producer side lives in robotctl/buffer/ipc.py (BufferProducer).
 """
 
 from __future__ import annotations

@@ -20,8 +20,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robotctl.control_table import CM_ID
 from robotctl.errors import ConfigError
+from robotctl.robot.control_table import CM_ID
 
 JOINT_NAMES = (
     "r_shoulder_pitch",
@@ -33,7 +33,8 @@ JOINT_NAMES = (
 )
 # The MX-28's reachable range in joint mode: +-180 degrees around the centre count.
 SERVO_RANGE_DEG = 180.0
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+# Shipped as package data (robotctl/robot/configs/*.toml), so a wheel install has them too.
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
 @dataclass(frozen=True)
@@ -355,7 +356,7 @@ def parse_robot_config(data: dict[str, Any], source: str = "<memory>") -> RobotC
 
 
 def resolve_config_path(path: str | Path) -> Path:
-    """A path as given, or a bare name ('op2_1') from the project's configs/ folder."""
+    """A path as given, or a bare name ('op2_1') from the shipped robotctl/robot/configs/."""
     p = Path(path)
     if p.exists():
         return p

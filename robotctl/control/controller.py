@@ -28,11 +28,8 @@ from concurrent.futures import wait as wait_futures
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from robotctl.buffer_ipc import BufferProducer, default_socket_path
-from robotctl.config import RobotConfig
-from robotctl.ctrl_robot import RobotLoop
-from robotctl.errors import ConfigError
-from robotctl.looptime import (
+from robotctl.buffer.ipc import BufferProducer, default_socket_path
+from robotctl.control.pacer import (
     LoopStats,
     deadlines_to_skip,
     hold_cpu_awake,
@@ -43,8 +40,11 @@ from robotctl.looptime import (
     try_realtime,
     unlock_memory,
 )
+from robotctl.control.robot_loop import RobotLoop
+from robotctl.control.safety import CtrlState, EStop, SafetySettings
+from robotctl.errors import ConfigError
 from robotctl.ports import resolve_port
-from robotctl.safety import CtrlState, EStop, SafetySettings
+from robotctl.robot.config import RobotConfig
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,9 @@ class ControllerSettings:
     use_pid: bool = True  # host PID from JointConfig.pid (False: servo control only)
     parallel: bool = True  # one worker thread per bus when there are several robots
     # A guardian process that turns torque off if this process dies without doing it
-    # (SIGKILL, OOM killer, native crash): robotctl.guardian.
+    # (SIGKILL, OOM killer, native crash): robotctl.control.guardian.
     guardian: bool = True
-    sockets: bool = True  # bind a producer socket per robot (robotctl.buffer_ipc)
+    sockets: bool = True  # bind a producer socket per robot (robotctl.buffer.ipc)
     socket_dir: str | None = None  # None: default_socket_path()
     log_rows_per_group: int = 500
     safety: SafetySettings = field(default_factory=SafetySettings)
@@ -107,11 +107,11 @@ class Controller:
             owners = dict(zip(names, ports, strict=True))
             raise ConfigError(f"controller: two robots on one port: {owners}")
         if bus_factory is None:
-            from robotctl.bus import Op2Bus as bus_factory
+            from robotctl.bus.op2_bus import Op2Bus as bus_factory
         self._pairs = pairs
         self._ports = ports
         self._bus_factory = bus_factory
-        self.guardian = None  # robotctl.guardian.Guardian while started
+        self.guardian = None  # robotctl.control.guardian.Guardian while started
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.robots: list[RobotLoop] = []
         self.estop = EStop()
@@ -126,7 +126,7 @@ class Controller:
         s = self.settings
         try:
             if s.guardian:  # armed before any servo is touched
-                from robotctl.guardian import Guardian
+                from robotctl.control.guardian import Guardian
 
                 cfgs = [c for c, _ in self._pairs]
                 self.guardian = Guardian(list(zip(cfgs, self._ports, strict=True)))

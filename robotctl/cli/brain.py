@@ -5,9 +5,7 @@ torch is imported inside the command functions so that `robotctl --help` stays f
 
 from __future__ import annotations
 
-import argparse
 import re
-import sys
 
 from brain.errors import BrainError
 
@@ -157,15 +155,3 @@ def register(subparsers) -> tuple[type[BaseException], ...]:
     i.add_argument("--ckpt", required=True)
     i.set_defaults(func=_cmd_info)
     return (BrainError,)
-
-
-if __name__ == "__main__":  # python -m brain.cli ... behaves as robotctl with brain only
-    ap = argparse.ArgumentParser(prog="brain")
-    sp = ap.add_subparsers(dest="command", required=True)
-    errors = register(sp)
-    a = ap.parse_args()
-    try:
-        sys.exit(a.func(a))
-    except errors as e:
-        print(f"brain {a.command}: error: {e}", file=sys.stderr)
-        sys.exit(2)

@@ -1,6 +1,6 @@
 """Encoder counts <-> SI for one robot's joints: the only place counts meet radians.
 
-Joint convention (see robotctl.config): servo_angle = direction * q + offset, and the
+Joint convention (see robotctl.robot.config): servo_angle = direction * q + offset, and the
 MX-28's 12-bit encoder value is CENTER_COUNT + servo_angle * COUNTS_PER_REV / (2 pi).
 """
 
@@ -10,8 +10,9 @@ import math
 
 import numpy as np
 
-from robotctl.config import RobotConfig
-from robotctl.control_table import (
+from robotctl.errors import LimitError
+from robotctl.robot.config import RobotConfig
+from robotctl.robot.control_table import (
     CENTER_COUNT,
     COUNTS_PER_REV,
     LOAD_FRACTION_PER_UNIT,
@@ -19,7 +20,6 @@ from robotctl.control_table import (
     SPEED_RPM_PER_UNIT,
     VOLTAGE_V_PER_UNIT,
 )
-from robotctl.errors import LimitError
 
 COUNTS_PER_RAD = COUNTS_PER_REV / (2 * math.pi)
 RAD_S_PER_SPEED_UNIT = SPEED_RPM_PER_UNIT * 2 * math.pi / 60

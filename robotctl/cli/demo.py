@@ -51,7 +51,7 @@ def _stage(n: int, title: str) -> float:
 
 
 def _run(argv: list[str]) -> None:
-    from robotctl.cli import main
+    from robotctl.cli.main import main
     from robotctl.errors import RobotctlError
 
     print("$ robotctl " + " ".join(argv), flush=True)
@@ -73,8 +73,8 @@ def write_play_trajectory(generated: Path, out: Path, steps: int, joint_names) -
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from hil_sim import SimConfig, Simulator
-    from robotctl.config import load_robot_config
     from robotctl.errors import RobotctlError
+    from robotctl.robot.config import load_robot_config
 
     if args.episodes < 1 or args.epochs < 1 or args.play_steps < 2:
         raise RobotctlError("--episodes and --epochs must be >= 1, --play-steps >= 2")
@@ -129,6 +129,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from robotctl.cli import main
+    from robotctl.cli.main import main
 
     sys.exit(main(["demo", *sys.argv[1:]]))

@@ -8,7 +8,7 @@ says otherwise.
 
 Each arm is a chain of three revolute joints built from `ArmGeometry` (offsets are given for
 the left arm; the right arm mirrors them, y -> -y), following the axis convention at the top
-of robotctl/config.py:
+of robotctl/robot/config.py:
 
     body --T(shoulder_pitch)-- Rot(a_pitch, q_pitch)                       shoulder pitch joint
          --T(shoulder_roll)--- Rot(-x, mount) Rot(-x, q_roll)              shoulder roll joint
@@ -56,12 +56,12 @@ import math
 
 import numpy as np
 
-from robotctl.config import JOINT_NAMES, ArmGeometry
+from robotctl.robot.config import JOINT_NAMES, ArmGeometry
 
 SIDES = ("r", "l")
 # Points of one arm chain, in order, as returned by `arm_points`.
 ARM_POINTS = ("shoulder_pitch", "shoulder_roll", "elbow", "hand")
-# Index of each joint in a posture vector (the order of robotctl.config.JOINT_NAMES).
+# Index of each joint in a posture vector (the order of robotctl.robot.config.JOINT_NAMES).
 _IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
 # The four X^ex dimensions, in order.
 XEX_NAMES = ("partner_r_hand_x", "partner_r_hand_y", "partner_l_hand_x", "partner_l_hand_y")

@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from robotctl.buffer import BufferState
-from robotctl.safety import CtrlState, SafetySettings
+from robotctl.buffer.servo_buffer import BufferState
+from robotctl.control.safety import CtrlState, SafetySettings
 
 EXIT_WATCHDOG = 1
 EXIT_FAULT = 3
 
 
 def register(sub):
-    from robotctl.trajectory_file import TrajectoryFileError
+    from robotctl.buffer.trajectory_file import TrajectoryFileError
 
     p = sub.add_parser("run", help="play a joint trajectory file through the servo-rate buffer")
     _common(p)
@@ -74,8 +74,8 @@ def _common(p) -> None:
 
 
 def _controller(args, producer_timeout):
-    from robotctl.config import load_robot_config
-    from robotctl.controller import Controller, ControllerSettings
+    from robotctl.control.controller import Controller, ControllerSettings
+    from robotctl.robot.config import load_robot_config
 
     cfg = load_robot_config(args.robot)
     settings = ControllerSettings(
@@ -90,7 +90,7 @@ def _controller(args, producer_timeout):
         log_dir = Path(args.log or Path("runlogs") / time.strftime("run-%Y%m%d-%H%M%S"))
 
     def bus(c, port):
-        from robotctl.bus import Op2Bus
+        from robotctl.bus.op2_bus import Op2Bus
 
         return Op2Bus(c, port, margin_s=args.bus_margin)
 
@@ -156,7 +156,7 @@ def _exit_code(ctrl) -> int:
 
 
 def cmd_run(args) -> int:
-    from robotctl.trajectory_file import load_trajectory
+    from robotctl.buffer.trajectory_file import load_trajectory
 
     ctrl, cfg, log_dir = _controller(args, args.producer_timeout)
     t_rel, q = load_trajectory(args.trajectory, cfg.joint_names)
@@ -206,9 +206,9 @@ def cmd_hold(args) -> int:
 
 
 def cmd_torque(args) -> int:
-    from robotctl.bus import Op2Bus
-    from robotctl.config import load_robot_config
-    from robotctl.safety import torque_off
+    from robotctl.bus.op2_bus import Op2Bus
+    from robotctl.control.safety import torque_off
+    from robotctl.robot.config import load_robot_config
 
     cfg = load_robot_config(args.robot)
     bus = Op2Bus(cfg, args.port)
@@ -225,8 +225,8 @@ def cmd_torque(args) -> int:
 
 
 def cmd_runlog(args) -> int:
-    from robotctl.buffer import BufferState
-    from robotctl.runlog import read_run_log
+    from robotctl.buffer.servo_buffer import BufferState
+    from robotctl.control.runlog import read_run_log
 
     log = read_run_log(args.path)
     robot = log.meta.get("robot", {})
