@@ -17,16 +17,32 @@ ROBOT = "op2_1"
 MID = np.radians([30.0, -30.0, -20.0, 20.0, 20.0, -20.0])
 
 
-def settle(sim, robot: str = ROBOT, timeout: float = 5.0) -> None:
-    """Wait until the limp arms have come to rest after the simulator starts."""
-    last = None
+# Rest = every joint within REST_TOL_RAD over REST_WINDOW_S of simulated time. The limp arms
+# swing for ~3 s after start-up and stand still for an instant at each turning point: two
+# samples 0.2 s apart that straddle one can differ by < 1e-3 rad while the arm is still
+# 0.11 rad from where it stops (it then comes to rest during the test, as if moved by it).
+# Over 0.5 s a swing moves ~0.6x its amplitude, so only arms really at rest pass.
+REST_WINDOW_S = 0.5
+REST_TOL_RAD = 1e-3
+
+
+def settle(sim, robot: str = ROBOT, timeout: float = 20.0) -> None:
+    """Wait until the limp arms have come to rest after the simulator starts; the timeout
+    (wall clock, s) is a hang guard: arms that never come to rest fail the test here."""
+    times: list[float] = []
+    poses: list[np.ndarray] = []
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
-        q = np.array(list(sim.joint_positions(robot).values()))
-        if last is not None and np.max(np.abs(q - last)) < 1e-3:
+        times.append(sim.time())  # simulated time: it may run slower than the wall clock
+        poses.append(np.array(list(sim.joint_positions(robot).values())))
+        # Drop samples older than needed to span the window.
+        while len(times) > 1 and times[-1] - times[1] >= REST_WINDOW_S:
+            del times[0], poses[0]
+        if times[-1] - times[0] >= REST_WINDOW_S and np.all(np.ptp(poses, axis=0) < REST_TOL_RAD):
             return
-        last = q
-        time.sleep(0.2)
+        time.sleep(0.05)
+    q = np.round(poses[-1], 4)
+    raise AssertionError(f"{robot}: arms not at rest after {timeout:.0f} s (last pose {q} rad)")
 
 
 def torques(sim, robot: str = ROBOT) -> dict[str, bool]:
