@@ -1,6 +1,6 @@
 """Checkpoints: one torch.save'd dict, written atomically, validated on load.
 
-Contents (pvrnn.md's list, plus what exact resumption needs):
+Contents (docs/pvrnn.md's list, plus what exact resumption needs):
     format        CHECKPOINT_FORMAT
     config        PVRNNConfig.to_dict()
     model         the network's state_dict

@@ -1,4 +1,4 @@
-"""Prior generation (pvrnn.md, stand-alone analysis).
+"""Prior generation (docs/pvrnn.md, stand-alone analysis).
 
 Take training sequence k; draw z_1, z_2 from its trained posterior (A^k at steps 1-2); from
 t = 3 on draw z from the prior; run to step 400. N runs differ only in their noise, all drawn

@@ -1,6 +1,6 @@
 """Sliding-window posterior inference (error regression), as a live brain runs it.
 
-Per step (pvrnn.md): the window covers the last `window` steps (fewer at the start); only the
+Per step (docs/pvrnn.md): the window covers the last `window` steps (fewer at the start); only the
 A inside it are optimised, for `iterations` Adam steps (Adam restarted every step, weights
 frozen), on the free energy of the observed dimensions. The state entering the window is the
 one the previous step's final pass had at that point; a new step's A starts where its prior

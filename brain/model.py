@@ -1,4 +1,4 @@
-"""The PV-RNN reference model and its variational free energy (see shared design pvrnn.md).
+"""The PV-RNN reference model and its variational free energy (docs/pvrnn.md explains it).
 
 This module is the specification in code: every other brain implementation (the fast kernels
 of issue 4) is checked against it, so it favours being read line by line over speed.
@@ -47,7 +47,7 @@ from brain.errors import DataError, ModelConfigError
 
 @dataclass(frozen=True)
 class LayerConfig:
-    """One row of pvrnn.md's layer table."""
+    """One row of docs/pvrnn.md's layer table."""
 
     d: int  # deterministic units
     z: int  # stochastic latent units

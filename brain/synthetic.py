@@ -6,7 +6,7 @@ mirroring the posture, through the OP2 forward kinematics (robotctl.robot.kinema
 geometry: no bus code). Primitives are smooth, start and end at a common home posture (so any
 chain of them is smooth) and stay inside the OP2 configs' joint limits. A probabilistic
 finite-state machine composes them: after A comes B with probability p_B (else C), after B or
-C comes A again; a sequence starts with A (pvrnn.md's A20B80C: p_B = 0.2).
+C comes A again; a sequence starts with A (docs/pvrnn.md's A20B80C: p_B = 0.2).
 """
 
 from __future__ import annotations

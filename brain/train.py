@@ -1,6 +1,6 @@
 """Training: Adam over all weights and every sequence's adaptive variables A, full BPTT.
 
-One epoch = one pass of the whole batch of training sequences (pvrnn.md: 20 x 400 steps),
+One epoch = one pass of the whole batch of training sequences (docs/pvrnn.md: 20 x 400 steps),
 fresh reparameterisation noise, one Adam step on F summed over sequences. A given seed gives
 the same result on one machine; resuming a checkpoint continues bit-exactly (weights, A,
 Adam state, noise generator and history are all in the checkpoint).
@@ -29,7 +29,7 @@ from brain.data import Normaliser, validate_sequences
 from brain.errors import BrainError, CheckpointError, ModelConfigError
 from brain.model import PVRNN, PVRNNConfig, draw_eps, free_energy, init_A
 
-DEFAULT_LR = 0.001  # pvrnn.md: Adam, lr 0.001
+DEFAULT_LR = 0.001  # docs/pvrnn.md: Adam, lr 0.001
 
 
 @dataclass
@@ -226,7 +226,7 @@ def train(
                     F.backward()
                     opt.step()
                 epoch += 1
-                # history per sequence (pvrnn.md's F is per sequence): sums divided by N
+                # history per sequence (docs/pvrnn.md's F is per sequence): sums divided by N
                 hist["F"].append(F.item() / N)
                 hist["rec"].append(parts["rec"].item() / N)
                 for l, k in enumerate(parts["kl"]):

@@ -36,7 +36,7 @@ class FaultSpec:
 
 @dataclass(frozen=True)
 class MotorModel:
-    """MX-28 DC motor + gearbox (hardware.md: 2.5 N*m stall, 55 rpm no-load at 12 V, 193:1)."""
+    """MX-28 DC motor + gearbox (docs/hardware.md: 2.5 N*m stall, 55 rpm no-load at 12 V, 193:1)."""
 
     stall_torque_nm: float = 2.5
     no_load_rpm: float = 55.0

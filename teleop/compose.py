@@ -1,7 +1,7 @@
 """Training sequences from recorded episodes, chained by a probabilistic finite-state machine.
 
 A P-FSM spec "A20B80C" means: after A comes B with 20 % and C with 80 %; after B or C comes A
-(pvrnn.md). A sequence starts with A and chains primitives of `steps` (40) brain steps each
+(docs/pvrnn.md). A sequence starts with A and chains primitives of `steps` (40) brain steps each
 until `length` steps are filled (the last one cut short if length is not a multiple). At
 each primitive a recorded episode of that label is drawn uniformly at random, so the
 variability in the training data is the operator's, not a synthetic one. Sequences are

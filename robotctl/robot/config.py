@@ -7,7 +7,7 @@ the file, the key and the problem.
 Joint angle convention: the joint angle q (rad) relates to the servo's own angle by
     servo_angle = direction * q + offset
 and the servo's encoder value is 2048 + servo_angle * 4096 / (2 pi) (12-bit MX-28).
-Joint axes (body frame x forward, y left, z up) follow hardware.md: shoulder pitch and elbow
+Joint axes (body frame x forward, y left, z up) follow docs/hardware.md: shoulder pitch and elbow
 about -y on the right arm and +y on the left; shoulder roll about -x on both arms, with a
 fixed mount roll so that q = 0 holds the upper arm `roll_mount_deg` out from vertical.
 """
@@ -72,7 +72,7 @@ class JointConfig:
 
 @dataclass(frozen=True)
 class ArmGeometry:
-    """OP2 arm geometry (metres, kg), approximate values from hardware.md; calibrate per robot.
+    """OP2 arm geometry (metres, kg), approximate values from docs/hardware.md; calibrate per robot.
 
     Offsets are given for the left arm (y > 0); the right arm mirrors them (y -> -y).
     """

@@ -2,7 +2,7 @@
 
 Both sides of the wire use these tables: robotctl's bus to address registers, hil_sim's
 firmware emulation to lay out its memory. Addresses, sizes and factory defaults are from
-the ROBOTIS e-manual (see ../shared/design/hardware.md).
+the ROBOTIS e-manual (docs/hardware.md summarises them).
 """
 
 from __future__ import annotations

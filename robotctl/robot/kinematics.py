@@ -2,7 +2,7 @@
 
 Frames
 ------
-*Body frame* of a robot (hardware.md): x forward, y left, z up, origin midway between the
+*Body frame* of a robot (docs/hardware.md): x forward, y left, z up, origin midway between the
 two shoulder pitch joints. All positions here are metres in the body frame unless a function
 says otherwise.
 
@@ -27,8 +27,8 @@ With these axes the right arm at q is the exact mirror image (y -> -y) of the le
 -q, so *mirroring a posture* swaps the arms and negates every joint angle (the same thing
 the OP2 framework does with encoder values, v -> 4096 - v). `mirror_posture` does that.
 
-The partner's view (X^ex, pvrnn.md)
------------------------------------
+The partner's view (X^ex, docs/pvrnn.md)
+----------------------------------------
 In a dyad the partner stands facing the observer: its body frame is the observer's turned
 180 degrees about z and moved `separation` metres along the observer's +x. A partner point
 (a, b, c) in its own body frame is (separation - a, -b, c) in the observer's.
@@ -168,7 +168,7 @@ def partner_view(
 
 
 def mirrored_partner_view(q, geometry: ArmGeometry | None = None) -> np.ndarray:
-    """X^ex in training: the view of a partner mirroring posture q (pvrnn.md), (N, 4) or (4,)."""
+    """X^ex in training (docs/pvrnn.md): the view of a partner mirroring q, (N, 4) or (4,)."""
     return partner_view(mirror_posture(q), geometry)
 
 

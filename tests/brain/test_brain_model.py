@@ -87,7 +87,7 @@ def test_free_energy_gradient_matches_finite_differences():
 
 
 def test_free_energy_matches_equations_written_out():
-    """One step-by-step recomputation of F straight from pvrnn.md, independent of forward()."""
+    """One step-by-step recomputation of F straight from docs/pvrnn.md, independent of forward()."""
     model, X, A_mu, A_ls, eps = _setup(B=1, T=3)
     F, parts = free_energy(model, X, A_mu, A_ls, eps)
     L = model.layers

@@ -31,7 +31,7 @@ def world_to_body(p, origin, quat):
 
 
 def body_origin(sim, robot):
-    # The torso frame's origin lies midway between the shoulder pitch joints (hardware.md);
+    # The torso frame's origin lies midway between the shoulder pitch joints (docs/hardware.md);
     # PyBullet's base position is the torso's centre of mass, not its URDF frame.
     a = np.array(sim.link_position(robot, "r_shoulder"))
     b = np.array(sim.link_position(robot, "l_shoulder"))
