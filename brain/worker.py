@@ -1,0 +1,200 @@
+"""A live brain worker: one process per robot, behind its controller's servo-rate buffer.
+
+    python -m brain.worker --ckpt r1.pt --robot op2_1 --obs-socket DIR/op2_1.obs \\
+        --buffer-socket /tmp/robotctl-ctrl/op2_1.sock --log run/op2_1.brain.parquet
+
+Lifecycle, spoken as JSON lines (stdout: worker -> parent, stdin: parent -> worker):
+
+1. load the checkpoint (a bad one: {"event": "error", ...}, exit 2), warm the kernels, bind
+   the observation socket, then {"event": "ready", "first_posture": [...], "warm_s": ...};
+2. wait for {"t0": T} on stdin: brain step k belongs to T + k / brain_hz (time.monotonic(),
+   shared by every process on the machine);
+3. each step: take every pending observation, run sliding-window inference, publish the
+   intention (X^pr of the prior rollout) as a trajectory stamped with the steps it is for,
+   log the step, and print {"event": "step", ...} (what the status line shows);
+4. stop on SIGTERM, SIGINT or stdin closing (the parent is gone): flush and close the log,
+   print {"event": "stopped", ...}, exit 0.
+
+The worker never moves anything itself: its trajectories go through the controller's limit
+and slew clamping, and a worker that dies or stalls lets the controller's watchdog hold its
+robot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import select
+import signal
+import sys
+import time
+
+from brain.brain import Brain, BrainSettings
+from brain.errors import BrainError
+from brain.steplog import StepLogWriter, step_row
+from robotctl.buffer.ipc import BufferProducer, ProducerError
+from robotctl.buffer.observations import ObservationReceiver
+from robotctl.errors import RobotctlError
+
+
+def _say(**msg) -> None:
+    sys.stdout.write(json.dumps(msg) + "\n")
+    sys.stdout.flush()
+
+
+class _Stop:
+    def __init__(self):
+        self.flag = False
+        for s in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(s, self._set)
+
+    def _set(self, *_):
+        self.flag = True
+
+
+def add_settings_args(p: argparse.ArgumentParser) -> None:
+    """The brain settings as command-line options (shared with `robotctl dyad`)."""
+    d = BrainSettings()
+    p.add_argument("--window", type=int, default=d.window, help=f"steps (default {d.window})")
+    p.add_argument("--iterations", type=int, default=d.iterations,
+                   help=f"Adam steps per brain step (default {d.iterations})")  # fmt: skip
+    p.add_argument("--lr", type=float, default=d.lr, help=f"Adam step size (default {d.lr})")
+    p.add_argument("--horizon", type=int, default=d.horizon,
+                   help=f"intention steps published ahead (default {d.horizon})")  # fmt: skip
+    p.add_argument("--backend", default=d.backend, choices=("fast", "torch"))
+    p.add_argument("--no-sample", action="store_true", help="eps = 0 (deterministic brain)")
+
+
+def settings_from_args(a, seed: int) -> BrainSettings:
+    return BrainSettings(
+        window=a.window, iterations=a.iterations, lr=a.lr, horizon=a.horizon, seed=seed,
+        sample=not a.no_sample, backend=a.backend,
+    )  # fmt: skip
+
+
+def settings_argv(s: BrainSettings) -> list[str]:
+    argv = ["--window", str(s.window), "--iterations", str(s.iterations), "--lr", str(s.lr),
+            "--horizon", str(s.horizon), "--backend", s.backend, "--seed", str(s.seed)]  # fmt: skip
+    return argv + ([] if s.sample else ["--no-sample"])
+
+
+def _read_start(stop: _Stop) -> float | None:
+    """Block until the parent sends {"t0": ...}; None when told to stop first."""
+    buf = b""
+    while not stop.flag:
+        r, _, _ = select.select([sys.stdin], [], [], 0.2)
+        if not r:
+            continue
+        chunk = os.read(sys.stdin.fileno(), 4096)
+        if not chunk:
+            return None  # the parent is gone
+        buf += chunk
+        if b"\n" in buf:
+            line = buf.split(b"\n", 1)[0]
+            try:
+                return float(json.loads(line)["t0"])
+            except (ValueError, KeyError, TypeError) as e:
+                raise BrainError(f"worker: bad start message {line!r}: {e}") from None
+    return None
+
+
+def serve(a) -> int:
+    stop = _Stop()
+    try:
+        settings = settings_from_args(a, a.seed)
+        t = time.monotonic()
+        brain = Brain(a.ckpt, settings)
+        brain.warm()
+        warm_s = time.monotonic() - t
+        rx = ObservationReceiver(a.obs_socket)
+    except (BrainError, RobotctlError, ValueError) as e:
+        _say(event="error", robot=a.robot, message=str(e))
+        return 2
+    producer = BufferProducer(a.buffer_socket)
+    _say(event="ready", robot=a.robot, first_posture=brain.first_posture().tolist(),
+         warm_s=warm_s, w=brain.w, pid=os.getpid())  # fmt: skip
+    try:
+        t0 = _read_start(stop)
+    except BrainError as e:
+        _say(event="error", robot=a.robot, message=str(e))
+        rx.close()
+        return 2
+    if t0 is None:
+        rx.close()
+        _say(event="stopped", robot=a.robot, steps=0)
+        return 0
+    dt = 1.0 / settings.brain_hz
+    log = StepLogWriter(
+        a.log,
+        {
+            "robot": a.robot,
+            "checkpoint": a.ckpt,
+            "settings": settings.to_dict(),
+            "t0": t0,
+            "w": brain.w,
+            "pid": os.getpid(),
+        },  # fmt: skip
+    )
+    steps = merged = stale = publish_failed = 0
+    try:
+        while not stop.flag:
+            if not rx.wait(0.2):
+                if _stdin_closed():
+                    break
+                continue
+            obs = rx.drain()
+            if not obs:
+                continue
+            bs = brain.step([(o.step, o.values) for o in obs])
+            if bs is None:
+                stale += len(obs)
+                continue
+            t_obs = max(o.t for o in obs if o.step == bs.step)
+            times = t0 + bs.times_steps * dt
+            published = True
+            try:
+                producer.publish(times, bs.intention)
+            except ProducerError:
+                published, publish_failed = False, publish_failed + 1
+            t_pub = time.monotonic()
+            log.add(step_row(bs, t_obs, t_pub, published))
+            steps += 1
+            merged += bs.consumed > 1
+            stale += bs.stale
+            kl = [float(v) for v in bs.result.kl]
+            _say(event="step", robot=a.robot, step=bs.step, latency_s=t_pub - t_obs,
+                 consumed=bs.consumed, kl=kl, F=bs.result.F, published=published)  # fmt: skip
+    finally:
+        rx.close()
+        producer.close()
+        summary = {"steps": steps, "merged_steps": merged, "stale": stale,
+                   "publish_failed": publish_failed, "rejected_obs": rx.rejected}  # fmt: skip
+        log.close({"summary": summary})
+        _say(event="stopped", robot=a.robot, **summary)
+    return 0
+
+
+def _stdin_closed() -> bool:
+    r, _, _ = select.select([sys.stdin], [], [], 0)
+    if not r:
+        return False
+    # readable with no data = EOF; the parent sends nothing after t0
+    return os.read(sys.stdin.fileno(), 1) == b""
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m brain.worker", description=__doc__)
+    p.add_argument("--ckpt", required=True)
+    p.add_argument("--robot", required=True)
+    p.add_argument("--obs-socket", required=True)
+    p.add_argument("--buffer-socket", required=True)
+    p.add_argument("--log", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    add_settings_args(p)
+    a = p.parse_args(argv)
+    return serve(a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
