@@ -17,7 +17,7 @@ together without a wire). It wraps SlidingWindowInference with the dyad's conven
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -26,7 +26,7 @@ from brain.checkpoint import load_checkpoint, model_from_checkpoint
 from brain.errors import BrainError
 from brain.inference import InferenceResult, SlidingWindowInference
 from brain.model import zero_eps
-from robotctl.defaults import BRAIN_HZ
+from brain.settings import BrainSettings
 from robotctl.robot.config import JOINT_NAMES
 from robotctl.robot.kinematics import XEX_NAMES
 
@@ -34,29 +34,6 @@ N_PR = len(JOINT_NAMES)  # X^pr: the robot's own joint angles (rad)
 N_EX = len(XEX_NAMES)  # X^ex: the partner's hand tips as the robot sees them (m)
 N_X = N_PR + N_EX
 XEX_MASK = np.array([False] * N_PR + [True] * N_EX)
-
-
-@dataclass(frozen=True)
-class BrainSettings:
-    """Sliding-window inference of a live brain; the defaults are the study's settings."""
-
-    window: int = 70  # steps (7 s at 10 Hz)
-    iterations: int = 200  # Adam steps on the window's A per brain step
-    lr: float = 0.05
-    horizon: int = 10  # steps of intention published ahead (1 s at 10 Hz)
-    seed: int = 0
-    sample: bool = True  # noise in the iterations and the rollout (the study's setting)
-    backend: str = "fast"
-    brain_hz: float = BRAIN_HZ
-
-    def __post_init__(self):
-        if self.horizon < 1:
-            raise BrainError(f"brain settings: horizon must be >= 1 step, got {self.horizon}")
-        if not self.brain_hz > 0:
-            raise BrainError(f"brain settings: brain_hz must be > 0, got {self.brain_hz}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

@@ -30,8 +30,9 @@ import signal
 import sys
 import time
 
-from brain.brain import Brain, BrainSettings
+from brain.brain import Brain
 from brain.errors import BrainError
+from brain.settings import add_settings_args, settings_from_args
 from brain.steplog import StepLogWriter, step_row
 from robotctl.buffer.ipc import BufferProducer, ProducerError
 from robotctl.buffer.observations import ObservationReceiver
@@ -51,32 +52,6 @@ class _Stop:
 
     def _set(self, *_):
         self.flag = True
-
-
-def add_settings_args(p: argparse.ArgumentParser) -> None:
-    """The brain settings as command-line options (shared with `robotctl dyad`)."""
-    d = BrainSettings()
-    p.add_argument("--window", type=int, default=d.window, help=f"steps (default {d.window})")
-    p.add_argument("--iterations", type=int, default=d.iterations,
-                   help=f"Adam steps per brain step (default {d.iterations})")  # fmt: skip
-    p.add_argument("--lr", type=float, default=d.lr, help=f"Adam step size (default {d.lr})")
-    p.add_argument("--horizon", type=int, default=d.horizon,
-                   help=f"intention steps published ahead (default {d.horizon})")  # fmt: skip
-    p.add_argument("--backend", default=d.backend, choices=("fast", "torch"))
-    p.add_argument("--no-sample", action="store_true", help="eps = 0 (deterministic brain)")
-
-
-def settings_from_args(a, seed: int) -> BrainSettings:
-    return BrainSettings(
-        window=a.window, iterations=a.iterations, lr=a.lr, horizon=a.horizon, seed=seed,
-        sample=not a.no_sample, backend=a.backend,
-    )  # fmt: skip
-
-
-def settings_argv(s: BrainSettings) -> list[str]:
-    argv = ["--window", str(s.window), "--iterations", str(s.iterations), "--lr", str(s.lr),
-            "--horizon", str(s.horizon), "--backend", s.backend, "--seed", str(s.seed)]  # fmt: skip
-    return argv + ([] if s.sample else ["--no-sample"])
 
 
 def _read_start(stop: _Stop) -> float | None:

@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "robotctl.cli.demo",
     "robotctl.cli.scan",
     "robotctl.cli.control",
+    "robotctl.cli.dyad",
     "robotctl.cli.brain",
     "robotctl.cli.teleop",
     "robotctl.cli.sim",

@@ -1,0 +1,457 @@
+"""`robotctl dyad`: two OP2s, each driven live by its own PV-RNN brain, watching each other.
+
+    robotctl dyad --r1 r1.pt --r2 r2.pt --sim --duration 60 --out runs/dyad
+    robotctl dyad report runs/dyad
+
+Processes: the simulator (embedded, with --sim) or the two real buses from the robot configs;
+this process as the controller owning both buses at 125 Hz; one brain worker per robot
+(`python -m brain.worker`). Sequence: check both checkpoints and configs (nothing moves on a
+bad one), start both workers and wait until they are warm, torque on holding the present
+pose, move both robots bumplessly to their brains' first intended postures, then run: at
+every brain step the controller sends each robot's measured joints, as X^ex, to the other
+robot's brain (robotctl.control.observation_tap); each brain publishes its intention to its
+own robot's servo-rate buffer. Ctrl-C / SIGTERM: e-stop, torque off on both robots. A worker
+that dies or stops publishing lets the watchdog hold its own robot, then torque it off; the
+other robot carries on; the summary says what happened.
+
+Output folder: manifest.json (settings, configs, t0, processes), <robot>.parquet (the
+controller's servo-rate log per robot), <robot>.brain.parquet (the brain-rate log per robot),
+summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import queue
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from robotctl.errors import RobotctlError
+
+READY_TIMEOUT_S = 300.0  # a worker's load + warm-up; the first run after an edit compiles
+MOVE_SPEED = 0.5  # rad/s: the move to the first postures (the slew clamp applies on top)
+START_MARGIN_S = 0.5  # between reaching the first postures and brain step 0
+
+
+class DyadError(RobotctlError):
+    pass
+
+
+def register(sub) -> tuple[type[BaseException], ...]:
+    p = sub.add_parser(
+        "dyad",
+        help="two OP2s driven live by their PV-RNN brains (`dyad report RUN`: figures)",
+        description=__doc__.split("\n\n")[2],
+    )
+    p.add_argument("report", nargs="*", help=argparse.SUPPRESS)
+    p.add_argument("--r1", help="checkpoint of robot 1's brain")
+    p.add_argument("--r2", help="checkpoint of robot 2's brain")
+    p.add_argument("--robot1", default="op2_1", help="robot 1's config (default op2_1)")
+    p.add_argument("--robot2", default="op2_2", help="robot 2's config (default op2_2)")
+    p.add_argument("--sim", action="store_true", help="start the simulator (embedded)")
+    p.add_argument("--duration", type=float, default=60.0, help="s of dyad (default 60)")
+    p.add_argument("--out", help="run folder (default runs/dyad-<time>)")
+    p.add_argument("--seed1", type=int, default=0, help="robot 1's brain noise seed")
+    p.add_argument("--seed2", type=int, default=1, help="robot 2's brain noise seed")
+    p.add_argument("--realtime", action="store_true",
+                   help="servo loop SCHED_FIFO, above the brains (privileged)")  # fmt: skip
+    p.add_argument("--brain-nice", type=int, default=5,
+                   help="niceness of the brain workers (default 5: below the loop)")  # fmt: skip
+    p.add_argument("--status", action="store_true", help="status line even when not a TTY")
+    from brain.settings import add_settings_args
+
+    add_settings_args(p)
+    p.set_defaults(func=cmd_dyad)
+    return (DyadError,)
+
+
+def cmd_dyad(args) -> int:
+    if args.report:
+        if args.report[0] != "report" or len(args.report) != 2:
+            raise DyadError(f"unexpected arguments {args.report}: did you mean `dyad report RUN`?")
+        from robotctl.cli.dyad_report import report
+
+        for line in report(args.report[1]):
+            print(line)
+        return 0
+    if not args.r1 or not args.r2:
+        raise DyadError("--r1 and --r2 (the two brains' checkpoints) are required")
+    from brain.settings import settings_from_args
+
+    s1, s2 = settings_from_args(args, args.seed1), settings_from_args(args, args.seed2)
+    out = Path(args.out or f"runs/dyad-{time.strftime('%Y%m%d-%H%M%S')}")
+    run = DyadRun(
+        (args.r1, args.r2), (args.robot1, args.robot2), (s1, s2), out, sim=args.sim,
+        realtime=args.realtime, brain_nice=args.brain_nice,
+    )  # fmt: skip
+    summary = run.run(args.duration, status=args.status or sys.stdout.isatty())
+    for line in summary_lines(summary):
+        print(line)
+    print(f"run folder: {out}")
+    return 0 if summary["outcome"] == "completed" else 1
+
+
+# ---- the workers, seen from here ------------------------------------------------------------
+
+
+@dataclass
+class WorkerHandle:
+    robot: str
+    proc: subprocess.Popen
+    obs_socket: Path
+    log: Path
+    ready: dict | None = None
+    error: str | None = None
+    steps: int = 0
+    latencies: list = field(default_factory=list)
+    consumed_gt1: int = 0
+    last_step: dict = field(default_factory=dict)
+    stopped: dict | None = None
+    exit_code: int | None = None
+    died_at: float | None = None
+    events: queue.Queue = field(default_factory=queue.Queue)
+
+    def read(self) -> None:
+        """Reader thread: the worker's JSON lines; EOF = the worker is gone."""
+        for raw in self.proc.stdout:
+            try:
+                msg = json.loads(raw)
+            except ValueError:
+                continue
+            ev = msg.get("event")
+            if ev == "step":
+                self.steps += 1
+                self.latencies.append(msg["latency_s"])
+                self.consumed_gt1 += msg["consumed"] > 1
+                self.last_step = msg
+            elif ev == "ready":
+                self.ready = msg
+            elif ev == "error":
+                self.error = msg.get("message")
+            elif ev == "stopped":
+                self.stopped = msg
+            self.events.put(ev)
+        self.exit_code = self.proc.wait()
+        if self.stopped is None:
+            self.died_at = time.monotonic()
+        self.events.put("exit")
+
+    def send(self, msg: dict) -> None:
+        try:
+            self.proc.stdin.write((json.dumps(msg) + "\n").encode())
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError, OSError):
+            pass  # it died; its reader thread records that
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """SIGTERM, then SIGKILL by PID if it does not end in `timeout` s."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.proc.stdin:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+
+
+def _percentile(v, q) -> float:
+    return float(np.percentile(v, q)) if len(v) else math.nan
+
+
+class DyadRun:
+    def __init__(self, checkpoints, robots, settings, out: Path, sim: bool = False,
+                 realtime: bool = False, brain_nice: int = 5, sim_config=None,
+                 safety=None, worker_env: dict | None = None):  # fmt: skip
+        from brain.brain import load_brain_model
+        from brain.errors import BrainError
+        from robotctl.robot.config import load_robot_config
+
+        self.out = Path(out)
+        self.checkpoints = [str(c) for c in checkpoints]
+        # Everything is checked before any process starts or any torque comes on.
+        for c in self.checkpoints:
+            try:
+                load_brain_model(c)
+            except BrainError as e:
+                raise DyadError(str(e)) from None
+        self.configs = [load_robot_config(r) for r in robots]
+        names = [c.name for c in self.configs]
+        if names[0] == names[1]:
+            raise DyadError(f"both robots are {names[0]!r}: give two different robot configs")
+        if not sim and self.configs[0].port == self.configs[1].port:
+            raise DyadError(f"both robot configs use the port {self.configs[0].port}")
+        if self.out.exists() and any(self.out.iterdir()):
+            raise DyadError(f"{self.out}: run folder exists and is not empty")
+        self.settings = list(settings)
+        self.sim_enabled = sim
+        self.sim_config = sim_config
+        self.realtime = realtime
+        self.brain_nice = brain_nice
+        self.safety = safety
+        self.worker_env = worker_env or {}
+        self.workers: list[WorkerHandle] = []
+        self.events: list[tuple[float, str]] = []
+
+    def _event(self, msg: str) -> None:
+        self.events.append((time.monotonic(), msg))
+
+    # ---- phases ---------------------------------------------------------------------------
+
+    def _start_workers(self, private: Path) -> None:
+        from brain.settings import settings_argv
+        from robotctl.procs import python_module
+
+        for cfg, ckpt, s in zip(self.configs, self.checkpoints, self.settings, strict=True):
+            obs = private / f"{cfg.name}.obs"
+            log = self.out / f"{cfg.name}.brain.parquet"
+            env = dict(os.environ, **self.worker_env)
+            proc = python_module(
+                "brain.worker", "--ckpt", ckpt, "--robot", cfg.name, "--obs-socket", str(obs),
+                "--buffer-socket", str(private / f"{cfg.name}.sock"), "--log", str(log),
+                *settings_argv(s), stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                preexec_fn=(lambda n=self.brain_nice: os.nice(n)) if self.brain_nice else None,
+            )  # fmt: skip
+            w = WorkerHandle(cfg.name, proc, obs, log)
+            threading.Thread(target=w.read, daemon=True, name=f"worker-{cfg.name}").start()
+            self.workers.append(w)
+
+    def _wait_ready(self) -> None:
+        t_end = time.monotonic() + READY_TIMEOUT_S
+        for w in self.workers:
+            while w.ready is None:
+                if w.error or w.exit_code is not None:
+                    raise DyadError(f"brain worker of {w.robot}: {w.error or 'exited'}")
+                if time.monotonic() > t_end:
+                    raise DyadError(f"brain worker of {w.robot}: not warm in {READY_TIMEOUT_S} s")
+                with contextlib.suppress(queue.Empty):
+                    w.events.get(timeout=0.2)
+            self._event(f"{w.robot}: brain warm in {w.ready['warm_s']:.1f} s (w {w.ready['w']})")
+
+    def run(self, duration: float, status: bool = False) -> dict:
+        from robotctl.buffer.observations import ObservationSender
+        from robotctl.control.controller import Controller, ControllerSettings
+        from robotctl.control.observation_tap import ObservationTap, TapLink
+        from robotctl.control.safety import SafetySettings
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        private = Path(tempfile.mkdtemp(prefix="robotctl-dyad-"))  # 0700: ours alone
+        sim = None
+        ctrl = None
+        tap = None
+        outcome = "completed"
+        try:
+            if self.sim_enabled:
+                from hil_sim import SimConfig, Simulator
+
+                sim = Simulator(self.sim_config or SimConfig.default(), stepped=False).start()
+                missing = [c.name for c in self.configs if c.name not in sim.ports]
+                if missing:
+                    raise DyadError(f"the simulator has no {missing} (it has {sorted(sim.ports)})")
+                ports = [sim.ports[c.name] for c in self.configs]
+            else:
+                ports = [c.port for c in self.configs]
+            self._start_workers(private)
+            self._wait_ready()
+            settings = ControllerSettings(
+                realtime=self.realtime, socket_dir=str(private),
+                safety=self.safety or SafetySettings(),
+            )  # fmt: skip
+            ctrl = Controller(list(zip(self.configs, ports, strict=True)), settings, self.out)
+            ctrl.estop.install_signal_handlers()
+            ctrl.start()
+            t0 = self._move_to_first_postures(ctrl)
+            links = [
+                TapLink(a.name, b.name, ObservationSender(w.obs_socket))
+                for a, b, w in (
+                    (self.configs[1], self.configs[0], self.workers[0]),
+                    (self.configs[0], self.configs[1], self.workers[1]),
+                )
+            ]
+            tap = ObservationTap(links, t0, self.settings[0].brain_hz)
+            self._write_manifest(t0, ports)
+            for w in self.workers:
+                w.send({"t0": t0})
+            self._event(f"dyad starts at t0 = {t0:.3f} (time.monotonic)")
+            with _DyadStatus(self, ctrl, status):
+                ctrl.run(duration=(t0 - time.monotonic()) + duration, on_cycle=tap)
+            if ctrl.estop.triggered:
+                outcome = "e-stop"
+        except KeyboardInterrupt:
+            outcome = "interrupted"
+        finally:
+            if ctrl is not None:
+                ctrl.stop()
+                ctrl.estop.restore_signal_handlers()
+            for w in self.workers:
+                w.stop()
+            if tap is not None:
+                tap.close()
+            if sim is not None:
+                sim.stop()
+            shutil.rmtree(private, ignore_errors=True)
+        summary = self._summary(ctrl, tap, outcome)
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        return summary
+
+    def _move_to_first_postures(self, ctrl) -> float:
+        """Bumpless move to each brain's first intended posture; returns t0 (brain step 0),
+        when both are there. The slew and start-speed clamps of the controller apply."""
+        now = time.monotonic()
+        moves = []
+        for w, cfg in zip(self.workers, self.configs, strict=True):
+            r = ctrl.robot(cfg.name)
+            goal = np.clip(np.asarray(w.ready["first_posture"]), r.limiter.lo, r.limiter.hi)
+            moves.append((cfg.name, r.measured.copy(), goal))
+        dur = max(1.5, max(float(np.max(np.abs(g - q))) / MOVE_SPEED for _, q, g in moves))
+        t0 = now + dur + START_MARGIN_S
+        for name, q, g in moves:
+            # reached at now + dur; held past t0 until the brain's first intention supersedes
+            ctrl.publish(name, [now + 0.05, now + dur, t0 + 1.0], np.vstack([q, g, g]))
+        self._event(f"moving to the first postures over {dur:.1f} s")
+        ctrl.run(duration=dur + START_MARGIN_S * 0.5)
+        return t0
+
+    def _write_manifest(self, t0: float, ports) -> None:
+        m = {
+            "format": "robotctl-dyad/1",
+            "t0": t0,
+            "brain_hz": self.settings[0].brain_hz,
+            "robots": [
+                {
+                    "name": c.name,
+                    "config": c.source,
+                    "port": p,
+                    "checkpoint": ck,
+                    "brain": s.to_dict(),
+                    "worker_pid": w.proc.pid,
+                    "servo_log": f"{c.name}.parquet",
+                    "brain_log": w.log.name,
+                    "partner": o.name,
+                }  # fmt: skip
+                for c, p, ck, s, w, o in zip(
+                    self.configs,
+                    ports,
+                    self.checkpoints,
+                    self.settings,
+                    self.workers,
+                    self.configs[::-1],
+                    strict=True,
+                )  # fmt: skip
+            ],
+            "sim": self.sim_enabled,
+        }
+        (self.out / "manifest.json").write_text(json.dumps(m, indent=2))
+
+    def _summary(self, ctrl, tap, outcome: str) -> dict:
+        robots = {}
+        csum = ctrl.summary() if ctrl is not None else {"robots": {}}
+        for w, cfg in zip(self.workers, self.configs, strict=True):
+            lat = np.asarray(w.latencies)
+            c = csum["robots"].get(cfg.name, {})
+            span = None
+            if w.steps > 1 and w.last_step:
+                span = w.last_step["step"]
+            robots[cfg.name] = {
+                "brain_steps": w.steps,
+                "brain_rate_hz": (w.steps / (span / self.settings[0].brain_hz)) if span else 0,
+                "latency_ms": {
+                    "median": 1e3 * _percentile(lat, 50),
+                    "p99": 1e3 * _percentile(lat, 99),
+                    "max": 1e3 * _percentile(lat, 100),
+                },
+                "merged_steps": w.consumed_gt1,
+                "worker_exit": w.exit_code,
+                "worker_died": w.died_at is not None,
+                "worker_summary": w.stopped,
+                "controller": c,
+            }
+        return {
+            "outcome": outcome,
+            "robots": robots,
+            "loop": {k: v for k, v in csum.items() if k != "robots"},
+            "observations": tap.summary() if tap is not None else None,
+            "events": [m for _, m in self.events],
+        }
+
+
+class _DyadStatus:
+    """A live status line (stderr, twice a second): per robot brain rate, latency, KL."""
+
+    def __init__(self, run: DyadRun, ctrl, enabled: bool):
+        self.run, self.ctrl, self.enabled = run, ctrl, enabled
+        self._stop = threading.Event()
+        self._t = None
+
+    def __enter__(self):
+        if self.enabled:
+            self._t = threading.Thread(target=self._loop, daemon=True, name="dyad-status")
+            self._t.start()
+        return self
+
+    def _loop(self):
+        last = {w.robot: (time.monotonic(), w.steps) for w in self.run.workers}
+        while not self._stop.wait(0.5):
+            parts = []
+            for w in self.run.workers:
+                t, n = last[w.robot]
+                now = time.monotonic()
+                rate = (w.steps - n) / (now - t)
+                last[w.robot] = (now, w.steps)
+                lat = w.latencies[-20:]
+                kl = w.last_step.get("kl", [])
+                state = self.ctrl.robot(w.robot).state.name
+                dead = " DEAD" if w.exit_code is not None else ""
+                parts.append(
+                    f"{w.robot}{dead} {state} {rate:4.1f} Hz "
+                    f"lat {1e3 * (np.median(lat) if lat else math.nan):5.1f} ms "
+                    f"KL[{' '.join(f'{v:.3g}' for v in kl)}]"
+                )
+            sys.stderr.write("\r" + " | ".join(parts) + "  ")
+            sys.stderr.flush()
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self._t is not None:
+            self._t.join()
+            sys.stderr.write("\n")
+
+
+def summary_lines(s: dict) -> list[str]:
+    lines = [f"dyad: {s['outcome']}"]
+    for name, r in s["robots"].items():
+        lat = r["latency_ms"]
+        c = r["controller"]
+        buf = c.get("buffer", {})
+        what = "worker died" if r["worker_died"] else f"worker exit {r['worker_exit']}"
+        lines.append(
+            f"  {name}: {r['brain_steps']} brain steps ({r['brain_rate_hz']:.2f} Hz), latency "
+            f"median {lat['median']:.1f} / p99 {lat['p99']:.1f} / max {lat['max']:.1f} ms, "
+            f"merged {r['merged_steps']}, underruns {buf.get('underruns')}, "
+            f"final state {c.get('state')}, {what}"
+        )
+        for e in c.get("events", [])[-5:]:
+            lines.append(f"      {e}")
+    loop = s["loop"]
+    if loop:
+        lines.append(
+            f"  servo loop: missed deadlines {loop.get('missed_deadlines')}, overruns "
+            f"{loop.get('overruns')}"
+        )
+    for e in s["events"]:
+        lines.append(f"  {e}")
+    return lines
