@@ -1,5 +1,9 @@
 """Simulator config (hil_sim/configs/sim.toml): robots, placement, motor/thermal model, faults.
 
+Each robot in the world is built from a robot description of the simulator's own
+(hil_sim/robots/*.toml, hil_sim/robot.py), never from robotctl's robot configs: the
+simulator stands for the physical robot, the configs for what the host believes about it.
+
 Validated like the robot configs: a bad file is refused with a ConfigError naming the file,
 the key and the problem. Values are SI (metres, seconds, volts, N*m) except where a key's
 name says otherwise.
@@ -13,10 +17,13 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from hil_sim.robot import RobotDescription, load_robot_description, resolve_description_path
 from robotctl.errors import ConfigError
-from robotctl.robot.config import JOINT_NAMES, RobotConfig, load_robot_config, resolve_config_path
+from robotctl.robot.config import JOINT_NAMES
 
 DEFAULT_SIM_CONFIG = Path(__file__).resolve().parent / "configs" / "sim.toml"
+# The world without a sim.toml: two OP2s and the master, each built as documented.
+DEFAULT_ROBOTS = {"op2_1": "op2", "op2_2": "op2", "master": "master"}
 
 
 @dataclass(frozen=True)
@@ -60,7 +67,7 @@ class ThermalModel:
 
 @dataclass(frozen=True)
 class SimConfig:
-    robots: tuple[RobotConfig, ...]
+    robots: tuple[RobotDescription, ...]
     physics_hz: float = 1000.0
     separation_m: float = 0.6  # between the two OP2s' body origins, facing each other
     height_m: float = 0.35  # body origin above the world origin
@@ -69,7 +76,6 @@ class SimConfig:
     supply_voltage: float = 12.0
     # Servos' EEPROM at start: return delay register (2 us units). 250 = factory 500 us.
     return_delay_time: int = 250
-    hard_stop_margin_deg: float = 15.0  # mechanical stops this far beyond the config limits
     seed: int = 0
     motor: MotorModel = MotorModel()
     thermal: ThermalModel = ThermalModel()
@@ -80,7 +86,7 @@ class SimConfig:
     def dt(self) -> float:
         return 1.0 / self.physics_hz
 
-    def robot(self, name: str) -> RobotConfig:
+    def robot(self, name: str) -> RobotDescription:
         for r in self.robots:
             if r.name == name:
                 return r
@@ -94,7 +100,7 @@ class SimConfig:
     def default(cls) -> SimConfig:
         if DEFAULT_SIM_CONFIG.exists():
             return cls.load(DEFAULT_SIM_CONFIG)
-        return cls(robots=tuple(load_robot_config(n) for n in ("op2_1", "op2_2", "master")))
+        return cls(robots=tuple(load_robot_description(d, n) for n, d in DEFAULT_ROBOTS.items()))
 
     @classmethod
     def load(cls, path: str | Path) -> SimConfig:
@@ -174,7 +180,6 @@ _TOP = {
     "gravity",
     "supply_voltage",
     "return_delay_time",
-    "hard_stop_margin_deg",
     "seed",
     "motor",
     "thermal",
@@ -186,24 +191,18 @@ def parse_sim_config(data: dict[str, Any], src: str = "<memory>") -> SimConfig:
     for k in data:
         if k not in _TOP:
             raise _fail(src, k, f"unknown key (allowed: {', '.join(sorted(_TOP))})")
-    rob = data.get("robots", {"op2_1": "op2_1", "op2_2": "op2_2", "master": "master"})
+    rob = data.get("robots", DEFAULT_ROBOTS)
     if not isinstance(rob, dict) or not rob:
-        raise _fail(src, "robots", "expected a table {name = robot config file}")
+        raise _fail(src, "robots", "expected a table {name = robot description file}")
     base = Path(src).parent if src != "<memory>" else None
     robots = []
-    for name, cfg_path in rob.items():
-        if not isinstance(cfg_path, str):
-            raise _fail(src, f"robots.{name}", f"expected a config path, got {cfg_path!r}")
-        p = Path(cfg_path)
-        if base is not None and not p.is_absolute() and (base / p).exists():
-            p = base / p
+    for name, desc_path in rob.items():
+        if not isinstance(desc_path, str):
+            raise _fail(src, f"robots.{name}", f"expected a description path, got {desc_path!r}")
         try:
-            rc = load_robot_config(resolve_config_path(p))
+            robots.append(load_robot_description(resolve_description_path(desc_path, base), name))
         except ConfigError as e:
             raise _fail(src, f"robots.{name}", str(e)) from None
-        if rc.name != name:
-            rc = replace(rc, name=name)
-        robots.append(rc)
     if sum(r.kind == "op2" for r in robots) > 2 or sum(r.kind == "master" for r in robots) > 1:
         raise _fail(src, "robots", "the world holds at most two OP2s and one master")
     kw: dict[str, Any] = {}
@@ -213,7 +212,6 @@ def parse_sim_config(data: dict[str, Any], src: str = "<memory>") -> SimConfig:
         ("height_m", 0.0, 5.0),
         ("gravity", 0.0, 50.0),
         ("supply_voltage", 0.0, 30.0),
-        ("hard_stop_margin_deg", 0.0, 90.0),
     ):
         if k in data:
             kw[k] = _num(src, k, data[k], lo, hi)

@@ -20,7 +20,7 @@ import enum
 import math
 import struct
 
-from hil_sim.motor import COUNTS_PER_RAD, ServoBank
+from hil_sim.motor import ACCEL_RAD_S2_PER_UNIT, ServoBank
 from robotctl.robot.control_table import (
     CM730,
     CM730_TABLE_SIZE,
@@ -241,11 +241,10 @@ class MX28Servo(Device):
             b.out_lim[i] = min(t.get(MX28.MAX_TORQUE), t.get(MX28.TORQUE_LIMIT)) / 1023.0
         if MX28.MOVING_SPEED in touched:
             rpm = t.get(MX28.MOVING_SPEED) * SPEED_RPM_PER_UNIT
-            b.speed_lim[i] = rpm * 2 * math.pi / 60 * COUNTS_PER_RAD
+            b.speed_lim[i] = rpm * 2 * math.pi / 60 * b.counts_per_rad[i]
         if MX28.GOAL_ACCELERATION in touched:
-            from hil_sim.motor import ACCEL_RAD_S2_PER_UNIT
-
-            b.acc_lim[i] = t.get(MX28.GOAL_ACCELERATION) * ACCEL_RAD_S2_PER_UNIT * COUNTS_PER_RAD
+            acc = t.get(MX28.GOAL_ACCELERATION) * ACCEL_RAD_S2_PER_UNIT
+            b.acc_lim[i] = acc * b.counts_per_rad[i]
         if MX28.PUNCH in touched:
             b.punch[i] = float(t.get(MX28.PUNCH))
         if MX28.MIN_VOLTAGE_LIMIT in touched or MX28.MAX_VOLTAGE_LIMIT in touched:

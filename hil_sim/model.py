@@ -1,31 +1,30 @@
-"""The OP2 upper body (and the master controller) as URDF, generated from ArmGeometry.
+"""The OP2 upper body (and the master controller) as URDF, from the simulator's robot description.
 
-The chain is exactly the one documented in robotctl/robot/kinematics.py (and the axis convention
-at the top of robotctl/robot/config.py), so PyBullet's link frames agree with robotctl's forward
-kinematics:
+Built from hil_sim/robots/*.toml (hil_sim/robot.py), never from robotctl's robot configs: the
+world is the physical robot. The chain (the one ROBOTIS documents, see the description files):
 
-    torso --[x_shoulder_pitch: T(shoulder_pitch), axis -y (r) / +y (l)]--> x_shoulder
-          --[x_shoulder_roll: T(shoulder_roll), mount Rot(-x, +-mount), axis -x]--> x_upper_arm
-          --[x_elbow: T(elbow), axis -y (r) / +y (l)]--> x_forearm
+    torso --[x_shoulder_pitch: T(shoulder_pitch), axis from the description]--> x_shoulder
+          --[x_shoulder_roll: T(shoulder_roll), mount Rot(-x, +-mount), axis ...]--> x_upper_arm
+          --[x_elbow: T(elbow), axis ...]--> x_forearm
           --[fixed: T(0, 0, -hand_length)]--> x_hand   (the hand tip)
 
-Offsets are the left arm's; the right arm mirrors y. URDF puts a child link's frame at its
-joint, so each link frame here is the frame reached after that joint's rotation.
+Offsets are the left arm's; the right arm mirrors y, and its mount roll is the mirror image
+(+mount about -x on the right, -mount on the left). URDF puts a child link's frame at its
+joint, so each link frame here is the frame reached after that joint's rotation; a joint's
+limits are its mechanical stops.
 """
 
 from __future__ import annotations
 
 import math
 
-from robotctl.robot.config import RobotConfig
+from hil_sim.robot import RobotDescription
 
 SIDES = ("r", "l")
 LINKS = ("torso",) + tuple(
     f"{s}_{n}" for s in SIDES for n in ("shoulder", "upper_arm", "forearm", "hand")
 )
-# The pitch-to-roll bracket is not in ArmGeometry (its servo is counted in the upper arm).
-BRACKET_MASS = 0.02
-HAND_TIP_MASS = 0.001
+HAND_TIP_MASS = 0.001  # a marker link at the hand tip
 
 
 def _v(x) -> str:
@@ -73,11 +72,15 @@ def _joint(name, parent, child, xyz, axis, lo=None, hi=None, rpy=(0.0, 0.0, 0.0)
     <limit lower="{lo:.9g}" upper="{hi:.9g}" effort="10" velocity="20"/></joint>"""
 
 
-def robot_urdf(cfg: RobotConfig, reflected_inertia: float, hard_stop_margin: float) -> str:
-    """URDF text of one robot: torso + two 3-joint arms + hand tips, from its config."""
-    g = cfg.geometry
+def robot_urdf(desc: RobotDescription, reflected_inertia: float) -> str:
+    """URDF text of one robot: torso + two 3-joint arms + hand tips, from its description.
+
+    `reflected_inertia` is the rotor's inertia at the servo's shaft (kg*m^2); at the joint it
+    is that times the gear ratio squared.
+    """
+    g = desc.geometry
     mount = math.radians(g.roll_mount_deg)
-    parts = [f'<?xml version="1.0"?>\n<robot name="{cfg.name}">']
+    parts = [f'<?xml version="1.0"?>\n<robot name="{desc.name}">']
     # The torso's inertial frame is its link frame: PyBullet reports a base's pose at its
     # centre of mass, and robot_base() must be the body frame between the shoulders. (The
     # base is fixed, so where its mass sits does not matter.)
@@ -86,11 +89,16 @@ def robot_urdf(cfg: RobotConfig, reflected_inertia: float, hard_stop_margin: flo
     )
     for s in SIDES:
         m = -1.0 if s == "r" else 1.0  # mirror y on the right arm
-        ax = (0.0, m, 0.0)  # pitch and elbow axes: -y right, +y left
 
-        def lim(joint: str, s: str = s) -> tuple[float, float]:
-            j = cfg.joint(f"{s}_{joint}")
-            return j.min - hard_stop_margin, j.max + hard_stop_margin
+        def joint(name: str, parent: str, child: str, xyz, rpy=(0.0, 0.0, 0.0), s=s) -> str:
+            j = desc.joint(f"{s}_{name}")
+            return _joint(f"{s}_{name}", parent, child, xyz, j.axis, j.min, j.max, rpy=rpy)
+
+        def rotor(name: str, s=s) -> tuple[float, float, float]:
+            """The rotor's inertia about the joint's axis, in the moving link's frame."""
+            j = desc.joint(f"{s}_{name}")
+            jr = reflected_inertia * j.gear_ratio**2
+            return tuple(abs(a) * jr for a in j.axis)
 
         sp = (g.shoulder_pitch[0], m * g.shoulder_pitch[1], g.shoulder_pitch[2])
         sr = (g.shoulder_roll[0], m * g.shoulder_roll[1], g.shoulder_roll[2])
@@ -101,45 +109,33 @@ def robot_urdf(cfg: RobotConfig, reflected_inertia: float, hard_stop_margin: flo
         parts.append(
             _link(
                 f"{s}_shoulder",
-                BRACKET_MASS,
+                g.bracket_mass,
                 tuple(c / 2 for c in sr),
                 (0.03, 0.03, 0.03),
-                extra=(0.0, reflected_inertia, 0.0),
+                extra=rotor("shoulder_pitch"),
             )
         )
-        parts.append(
-            _joint(f"{s}_shoulder_pitch", "torso", f"{s}_shoulder", sp, ax, *lim("shoulder_pitch"))
-        )
+        parts.append(joint("shoulder_pitch", "torso", f"{s}_shoulder", sp))
         parts.append(
             _link(
                 f"{s}_upper_arm",
                 g.upper_arm_mass,
                 tuple(c / 2 for c in el),
                 (0.03, 0.03, max(ua_len, 0.01)),
-                extra=(reflected_inertia, 0.0, 0.0),
+                extra=rotor("shoulder_roll"),
             )
         )
-        parts.append(
-            _joint(
-                f"{s}_shoulder_roll",
-                f"{s}_shoulder",
-                f"{s}_upper_arm",
-                sr,
-                (-1.0, 0.0, 0.0),
-                *lim("shoulder_roll"),
-                rpy=roll_rpy,
-            )
-        )
+        parts.append(joint("shoulder_roll", f"{s}_shoulder", f"{s}_upper_arm", sr, rpy=roll_rpy))
         parts.append(
             _link(
                 f"{s}_forearm",
                 g.forearm_mass,
                 (0.0, 0.0, -g.hand_length / 2),
                 (0.025, 0.025, g.hand_length),
-                extra=(0.0, reflected_inertia, 0.0),
+                extra=rotor("elbow"),
             )
         )
-        parts.append(_joint(f"{s}_elbow", f"{s}_upper_arm", f"{s}_forearm", el, ax, *lim("elbow")))
+        parts.append(joint("elbow", f"{s}_upper_arm", f"{s}_forearm", el))
         parts.append(
             _link(f"{s}_hand", HAND_TIP_MASS, (0, 0, 0), (0.01, 0.01, 0.01), colour="0.9 0.5 0.1 1")
         )

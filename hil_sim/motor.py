@@ -25,6 +25,12 @@ applied damping is b*g with g = (1 - exp(-x)) / x, x = b*dt/J (g -> 1 for a fine
 D term is scaled by g before the output is clipped, so a D term large enough to saturate the
 output cannot reverse the joint within one step either. (At the default 1 kHz and rotor
 inertia g is 0.93 for the back-EMF alone.)
+
+Counts meet radians here, with the simulator's own robot description (hil_sim/robot.py):
+each servo is mounted on its joint with a direction, a zero offset (counts) and a gear ratio,
+and reads the joint through its own encoder. Everything above is in the servo's frame (its
+shaft angle, speed and torque); sense() and the joint torques step() returns translate to
+and from the joint, so a host that believes in a different mounting sees the difference.
 """
 
 from __future__ import annotations
@@ -35,8 +41,8 @@ import numpy as np
 from numba import njit
 
 from hil_sim.config import SimConfig
-from robotctl.bus.codec import COUNTS_PER_RAD  # the one place counts meet radians
-from robotctl.robot.control_table import CENTER_COUNT, COUNTS_PER_REV, SPEED_RPM_PER_UNIT, ErrorBit
+from hil_sim.robot import Encoder, JointMount
+from robotctl.robot.control_table import SPEED_RPM_PER_UNIT, ErrorBit
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 ACCEL_RAD_S2_PER_UNIT = math.radians(8.583)  # goal acceleration register (MX-28)
@@ -54,13 +60,18 @@ class ServoBank:
         self.omega_nl = m.no_load_rpm * RPM_TO_RAD_S
         self.th = th
         z = np.zeros
-        # Mounting: servo angle = direction * q + offset (robotctl.robot.config convention).
-        self.direction = np.ones(n)
-        self.offset = z(n)
+        enc = Encoder()  # until mount() says which servo sits on which joint
+        # Mounting (mount()): servo shaft angle = ratio * q with ratio = direction * gear
+        # ratio; encoder counts = centre + offset + shaft angle * counts_per_rad.
+        self.ratio = np.ones(n)
+        self.offset = z(n)  # counts
+        self.centre = np.full(n, float(enc.centre_count))
+        self.counts_per_rad = np.full(n, enc.counts_per_rad)
+        self.max_count = np.full(n, enc.counts_per_rev - 1)
         # Registers (decoded).
         self.torque_on = z(n, bool)
         self.powered = z(n, bool)
-        self.goal = np.full(n, float(CENTER_COUNT))  # counts
+        self.goal = self.centre.copy()  # counts
         self.speed_lim = z(n)  # counts/s, 0 = none
         self.acc_lim = z(n)  # counts/s^2, 0 = none
         self.kp = np.full(n, 4.0)
@@ -73,15 +84,15 @@ class ServoBank:
         self.temp_lim = np.full(n, 80.0)
         self.shutdown_mask = np.full(n, 36, dtype=np.int64)
         self.supply = np.full(n, cfg.supply_voltage)
-        # Each joint's effective inertia (kg*m^2), refreshed from the world as the arm moves;
-        # the rotor alone until then (a lower bound: it is always on the joint's axis).
+        # Each servo's effective inertia at its shaft (kg*m^2), refreshed from the world as
+        # the arm moves (set_joint_inertia); the rotor alone until then (a lower bound).
         self.inertia = np.full(n, m.reflected_inertia)
         # Dynamic state.
-        self.sp = np.full(n, float(CENTER_COUNT))
+        self.sp = self.centre.copy()
         self.sp_vel = z(n)
         self.integ = z(n)
         self.prev_e = z(n)
-        self.pos = np.full(n, float(CENTER_COUNT))  # counts (float)
+        self.pos = self.centre.copy()  # counts (float)
         self.omega = z(n)  # servo-frame rad/s
         self.tau = z(n)  # servo-frame N*m
         self.temp = np.full(n, th.ambient_c)
@@ -89,9 +100,23 @@ class ServoBank:
         self.latched = z(n, dtype=np.int64)  # overload / overheat bits, kept until torque on
         self.shutdown = z(n, bool)
 
+    def mount(self, i: int, joint: JointMount, encoder: Encoder) -> None:
+        """Servo i drives `joint` (before any sense()): mounting and encoder of the robot."""
+        self.ratio[i] = joint.direction * joint.gear_ratio
+        self.offset[i] = joint.zero_offset_counts
+        self.centre[i] = encoder.centre_count
+        self.counts_per_rad[i] = encoder.counts_per_rad
+        self.max_count[i] = encoder.counts_per_rev - 1
+        self.goal[i] = self.sp[i] = self.pos[i] = self.centre[i]
+
     def sense(self, q: np.ndarray, qd: np.ndarray) -> None:
-        self.pos[:] = CENTER_COUNT + (self.direction * q + self.offset) * COUNTS_PER_RAD
-        self.omega[:] = self.direction * qd
+        """Joint angles and velocities (rad, rad/s) -> each servo's encoder and shaft speed."""
+        self.pos[:] = self.centre + self.offset + self.ratio * q * self.counts_per_rad
+        self.omega[:] = self.ratio * qd
+
+    def set_joint_inertia(self, j: np.ndarray) -> None:
+        """Effective joint inertias (kg*m^2) -> the inertia each servo's shaft feels."""
+        self.inertia[:] = j / (self.ratio * self.ratio)
 
     def errors(self) -> np.ndarray:
         """Condition bits per servo (voltage, overheating, overload) for status packets."""
@@ -112,7 +137,7 @@ class ServoBank:
             self.speed_lim, self.acc_lim, self.kp, self.ki, self.kd, self.integ, self.prev_e,
             self.punch, self.out_lim, self.pos, self.omega, self.supply, self.volt_lo,
             self.volt_hi, self.temp, self.temp_lim, self.stall_t, self.latched,
-            self.shutdown_mask, self.direction, self.inertia, self.tau, out,
+            self.shutdown_mask, self.ratio, self.counts_per_rad, self.inertia, self.tau, out,
         )  # fmt: skip
         return out
 
@@ -138,7 +163,7 @@ class ServoBank:
         self.stall_t[i] = 0.0
         self.integ[i] = 0.0
         self.sp_vel[i] = 0.0
-        g = float(np.clip(round(self.pos[i]), 0, COUNTS_PER_REV - 1))
+        g = float(np.clip(round(self.pos[i]), 0, self.max_count[i]))
         self.goal[i] = g
         self.sp[i] = g
         self.prev_e[i] = 0.0
@@ -154,7 +179,7 @@ class ServoBank:
         load = min(int(round(abs(tq) / self.tau_stall * 1023)), 1023)
         moving = float(self.sp[i]) != float(self.goal[i]) or abs(om) > 0.05
         return (
-            min(max(int(round(pos)), 0), 4095),
+            min(max(int(round(pos)), 0), int(self.max_count[i])),
             speed | (1024 if om < 0 else 0),
             load | (1024 if tq < 0 else 0),
             int(round(float(self.supply[i]) * 10)) & 0xFF,
@@ -182,7 +207,7 @@ def _step_kernel(
     dt, tau_stall, v_nom, omega_nl, ambient, rise, tau_th, overload_s,
     torque_on, powered, shutdown, goal, sp, sp_vel, speed_lim, acc_lim, kp, ki, kd, integ,
     prev_e, punch, out_lim, pos, omega, supply, volt_lo, volt_hi, temp, temp_lim, stall_t,
-    latched, shutdown_mask, direction, inertia, tau, out,
+    latched, shutdown_mask, ratio, counts_per_rad, inertia, tau, out,
 ):  # fmt: skip
     """One firmware tick of every servo (compiled: 18 servos cost microseconds, not 100s)."""
     for i in range(goal.shape[0]):
@@ -224,7 +249,7 @@ def _step_kernel(
         # is -omega in counts/s) both act as g times their explicit value; scaling D before
         # the output is clipped keeps a saturating D term from reversing the joint in a step.
         b = tau_stall / omega_nl
-        b_d = tau_stall * supply[i] / (1023.0 * v_nom) * kd[i] * COUNTS_PER_RAD
+        b_d = tau_stall * supply[i] / (1023.0 * v_nom) * kd[i] * counts_per_rad[i]
         x = (b + b_d) * dt / inertia[i]
         g = (1.0 - math.exp(-x)) / x if x > 1e-9 else 1.0
         u = kp[i] * e + ki[i] * integ[i] + g * kd[i] * de
@@ -258,4 +283,5 @@ def _step_kernel(
             if cause:
                 shutdown[i] = True
                 latched[i] |= cause
-        out[i] = 0.0 if shutdown[i] else direction[i] * t
+        # Through an ideal gear train the joint gets ratio times the shaft's torque.
+        out[i] = 0.0 if shutdown[i] else ratio[i] * t

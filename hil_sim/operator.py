@@ -4,7 +4,8 @@ The operator's hand pushes the master's joints (`Simulator.hand`, a compliant PD
 the physics, so the master moves like an arm being guided, not teleported). Each primitive
 starts and ends at HOME and is a chain of keyframes joined by minimum-jerk segments, in
 *anatomical* joint terms (forward, outward, flexion positive on both arms; `to_posture` maps
-them to joint angles, whose signs differ between the arms, see robotctl.robot.kinematics):
+them to joint angles, whose signs differ between the arms: which sign is forward follows
+from the joint axes of the master's description, hil_sim/robots/master.toml):
 
     A  both arms raised forward together, elbows stretching       (symmetric, slow)
     B  right arm out to the side, waving twice at the elbow       (right arm only)
@@ -18,16 +19,43 @@ drift, both faded in and out so the endpoints stay at HOME.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from hil_sim.robot import RobotDescription, load_robot_description
 from robotctl.robot.config import JOINT_NAMES
 
-# Anatomical sign of each joint: +1 where positive q is forward / outward / flexion.
-_SIGN = np.array([1.0 if n.startswith("r_") else -1.0 for n in JOINT_NAMES])
+
+def anatomical_signs(desc: RobotDescription) -> np.ndarray:
+    """+1 per joint (JOINT_NAMES order) where positive q is forward (shoulder pitch), outward
+    (shoulder roll) or flexion (elbow), -1 where it is the opposite.
+
+    Read off the joint axes: a link hanging from the joint (along -z) moves along
+    axis x (0, 0, -1) for positive q; forward is +x, outward is -y on the right, +y on the left.
+    """
+    signs = []
+    for name in JOINT_NAMES:
+        move = np.cross(desc.joint(name).axis, (0.0, 0.0, -1.0))
+        if "roll" in name:
+            want = (0.0, -1.0 if name.startswith("r_") else 1.0, 0.0)
+        else:
+            want = (1.0, 0.0, 0.0)
+        d = float(move @ np.array(want))
+        if abs(d) < 0.5:
+            raise ValueError(
+                f"{desc.source}: {name}: axis {desc.joint(name).axis} neither "
+                "raises nor lowers a hanging link the anatomical way"
+            )
+        signs.append(math.copysign(1.0, d))
+    return np.array(signs)
+
+
+# Anatomical sign of each joint of the master this operator guides.
+_SIGN = anatomical_signs(load_robot_description("master"))
 # HOME in anatomical terms (rad): arms slightly forward, hanging closer in than the 45 degree
 # roll mount, elbows a little bent. Order: r/l pitch, r/l roll, r/l elbow (JOINT_NAMES).
 HOME_ANAT = np.array([0.2, 0.2, -0.5, -0.5, 0.4, 0.4])

@@ -78,13 +78,12 @@ class SimServer:
         self.t = 0.0
         self.steps = 0
         self.stop_flag = False
-        for r, rc in enumerate(cfg.robots):
+        for r, rc in enumerate(cfg.robots):  # robot descriptions: the robots as built
             bus = Bus(rc.name, rc.baud)
-            for jc in rc.joints:
-                i = r * k + JOINT_NAMES.index(jc.name)
-                self.bank.direction[i] = jc.direction
-                self.bank.offset[i] = jc.offset
-                servo = MX28Servo(self.bank, i, jc.id, cfg.return_delay_time, rc.baud)
+            for jm in rc.joints:
+                i = r * k + JOINT_NAMES.index(jm.name)
+                self.bank.mount(i, jm, rc.encoder)
+                servo = MX28Servo(self.bank, i, jm.id, cfg.return_delay_time, rc.baud)
                 bus.devices.append(servo)
                 bus.servos.append(servo)
             if rc.controller_id is not None:
@@ -117,7 +116,7 @@ class SimServer:
     # -- physics -------------------------------------------------------------------------
     def step_once(self) -> None:
         if self.steps % INERTIA_EVERY == 0:
-            self.bank.inertia[:] = self.world.joint_inertia()
+            self.bank.set_joint_inertia(self.world.joint_inertia())
         self.bank.sense(self.world.q, self.world.qd)
         tau = self.bank.step(self.cfg.dt)
         self.world.apply_and_step(tau)

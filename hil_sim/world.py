@@ -43,10 +43,9 @@ class World:
         self._indices: dict[str, list[int]] = {}
         self._friction = cfg.motor.friction_nm
         self.blocked: dict[str, str | None] = {}
-        margin = math.radians(cfg.hard_stop_margin_deg)
         tmp = tempfile.mkdtemp(prefix="hil_sim_urdf_")
         n_op2 = 0
-        for rc in cfg.robots:
+        for rc in cfg.robots:  # robot descriptions (hil_sim/robot.py)
             if rc.kind == "master":
                 pos, yaw = cfg.master_position, 0.0
             else:
@@ -56,7 +55,7 @@ class World:
                 n_op2 += 1
             path = os.path.join(tmp, f"{rc.name}.urdf")
             with open(path, "w") as f:
-                f.write(robot_urdf(rc, cfg.motor.reflected_inertia, margin))
+                f.write(robot_urdf(rc, cfg.motor.reflected_inertia))
             body = pb.loadURDF(
                 path,
                 basePosition=pos,

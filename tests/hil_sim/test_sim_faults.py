@@ -97,7 +97,7 @@ def test_faults_from_config(make_sim, raw_port):
 
 
 def test_sim_config_validation_names_the_key():
-    base = {"robots": {"op2_1": "op2_1"}}
+    base = {"robots": {"op2_1": "op2"}}  # robot op2_1, built as hil_sim/robots/op2.toml
     with pytest.raises(ConfigError, match=r"f\.toml: faults\.op2_1\.drop_prob"):
         parse_sim_config({**base, "faults": {"op2_1": {"drop_prob": 3}}}, "f.toml")
     with pytest.raises(ConfigError, match=r"faults\.op2_7: no such robot"):
