@@ -227,12 +227,13 @@ def parse_robot_description(data: dict, name: str, src: str = "<memory>") -> Rob
     ids: dict[int, str] = {}
     for n, t in enumerate(raw):
         jm = _joint(src, n, t, enc)
+        where = f"joints[{n}] ({jm.name})"
         if jm.name in joints:
-            raise _fail(src, f"joints[{n}].name", f"duplicate joint {jm.name}")
+            raise _fail(src, f"{where}.name", "duplicate joint")
         if jm.id in ids:
-            raise _fail(src, f"joints[{n}].id", f"duplicate ID {jm.id} (also {ids[jm.id]})")
+            raise _fail(src, f"{where}.id", f"duplicate ID {jm.id} (also {ids[jm.id]})")
         if jm.id == cid:
-            raise _fail(src, f"joints[{n}].id", f"ID {jm.id} is the sub-controller's")
+            raise _fail(src, f"{where}.id", f"ID {jm.id} is the sub-controller's")
         joints[jm.name] = jm
         ids[jm.id] = jm.name
     missing = [j for j in JOINT_NAMES if j not in joints]
