@@ -47,8 +47,8 @@ def anatomical_signs(desc: RobotDescription) -> np.ndarray:
         d = float(move @ np.array(want))
         if abs(d) < 0.5:
             raise ValueError(
-                f"{desc.source}: {name}: axis {desc.joint(name).axis} neither "
-                "raises nor lowers a hanging link the anatomical way"
+                f"{desc.source}: {name}: axis {desc.joint(name).axis} does not move a hanging "
+                "link forward/back (pitch, elbow) or in/out (roll)"
             )
         signs.append(math.copysign(1.0, d))
     return np.array(signs)
