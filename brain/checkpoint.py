@@ -17,7 +17,6 @@ Contents (pvrnn.md's list, plus what exact resumption needs):
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ import torch
 from brain.data import Normaliser
 from brain.errors import CheckpointError, ModelConfigError
 from brain.model import PVRNN, PVRNNConfig
+from robotctl.fileio import atomic_path
 
 CHECKPOINT_FORMAT = "pvrnn-checkpoint-1"
 _REQUIRED = (
@@ -58,22 +58,11 @@ def file_sha256(path: str | Path) -> str:
 
 
 def save_checkpoint(path: str | Path, ckpt: dict) -> Path:
-    """Write atomically: temp file in the same folder, fsync, rename over the target.
-
-    A crash or Ctrl-C mid-write leaves the previous checkpoint (or none), never half a file.
-    """
+    """Write atomically (robotctl.fileio): a crash or Ctrl-C mid-write leaves the previous
+    checkpoint (or none), never half a file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(ckpt, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp:
+        torch.save(ckpt, tmp)
     return path
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from brain.errors import DataError
+from robotctl.fileio import atomic_path
 
 SEQUENCES_KEY = "sequences"
 RECIPE_KEY = "recipe"
@@ -49,10 +50,8 @@ def save_sequences(path: str | Path, X, recipe: dict) -> Path:
     """Write sequences and their recipe (JSON-serialisable dict) to an .npz file."""
     X = validate_sequences(X, source=str(path))
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **{SEQUENCES_KEY: X, RECIPE_KEY: np.array(json.dumps(recipe, sort_keys=True))})
-    tmp.replace(path)
+    with atomic_path(path) as tmp, open(tmp, "xb") as f:  # a file: np.savez keeps its name
+        np.savez(f, **{SEQUENCES_KEY: X, RECIPE_KEY: np.array(json.dumps(recipe, sort_keys=True))})
     return path
 
 

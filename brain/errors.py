@@ -1,6 +1,7 @@
 """brain's exception hierarchy: each message names the file/field and the problem.
 
-brain does not depend on robotctl (no serial or bus code), so these stand on their own.
+brain reads only robotctl's bottom layer (defaults, robot facts, file writing), never its
+serial or bus code, so these stand on their own rather than derive from RobotctlError.
 """
 
 
@@ -18,3 +19,7 @@ class CheckpointError(BrainError):
 
 class ModelConfigError(BrainError):
     """A PV-RNN config is invalid (layer sizes, time constants, meta-priors)."""
+
+
+class PfsmError(BrainError, ValueError):
+    """A P-FSM spec (e.g. "A20B80C") or probability is malformed."""

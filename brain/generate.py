@@ -19,6 +19,8 @@ from brain.data import Normaliser
 from brain.errors import BrainError
 from brain.model import PVRNN, draw_eps
 from brain.train import trained_A
+from robotctl.defaults import GENERATION_RUNS, GENERATION_STEPS
+from robotctl.fileio import atomic_path
 
 POSTERIOR_STEPS = 2  # z_1, z_2 from the posterior, then the prior
 
@@ -39,8 +41,8 @@ def generate_prior(
     A_mu: list[torch.Tensor],
     A_logsigma: list[torch.Tensor],
     normaliser: Normaliser,
-    runs: int = 20,
-    steps: int = 400,
+    runs: int = GENERATION_RUNS,
+    steps: int = GENERATION_STEPS,
     seed: int = 0,
     posterior_steps: int = POSTERIOR_STEPS,
 ) -> Generated:
@@ -80,7 +82,11 @@ def generate_prior(
 
 
 def generate_from_checkpoint(
-    ckpt_path: str | Path, sequence: int, runs: int = 20, steps: int = 400, seed: int = 0
+    ckpt_path: str | Path,
+    sequence: int,
+    runs: int = GENERATION_RUNS,
+    steps: int = GENERATION_STEPS,
+    seed: int = 0,
 ) -> Generated:
     ckpt = load_checkpoint(ckpt_path)
     model, norm = model_from_checkpoint(ckpt)
@@ -98,15 +104,13 @@ def generate_from_checkpoint(
 def save_generated(path: str | Path, g: Generated) -> Path:
     """.npz: X, X_norm, z_l / mu_p_l / sigma_p_l per layer, recipe (JSON)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"X": g.X, "X_norm": g.X_norm}
     for l in range(len(g.z)):
         arrays[f"z_{l}"] = g.z[l]
         arrays[f"mu_p_{l}"] = g.mu_p[l]
         arrays[f"sigma_p_{l}"] = g.sigma_p[l]
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, recipe=np.array(json.dumps(g.recipe, sort_keys=True)), **arrays)
-    tmp.replace(path)
+    with atomic_path(path) as tmp, open(tmp, "xb") as f:  # a file: np.savez keeps its name
+        np.savez(f, recipe=np.array(json.dumps(g.recipe, sort_keys=True)), **arrays)
     return path
 
 

@@ -24,6 +24,7 @@ import torch
 from brain.data import Normaliser
 from brain.errors import BrainError, DataError
 from brain.model import PVRNN, draw_eps, free_energy, zero_eps
+from robotctl.defaults import HORIZON, ITERATIONS, WINDOW
 
 
 class TorchWindowBackend:
@@ -109,10 +110,10 @@ class SlidingWindowInference:
     def __init__(
         self,
         model: PVRNN,
-        window: int = 70,
-        iterations: int = 200,
+        window: int = WINDOW,
+        iterations: int = ITERATIONS,
         lr: float = 0.05,
-        horizon: int = 10,
+        horizon: int = HORIZON,
         mask=None,
         normaliser: Normaliser | None = None,
         seed: int = 0,

@@ -43,6 +43,7 @@ import torch
 from torch import Tensor, nn
 
 from brain.errors import DataError, ModelConfigError
+from robotctl.defaults import N_X
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,7 @@ class LayerConfig:
 @dataclass(frozen=True)
 class PVRNNConfig:
     layers: tuple[LayerConfig, ...]  # index 0 = bottom (fast) layer, the one X is read from
-    n_x: int = 10  # 6 joint angles (X^pr) + 4 hand-tip coordinates (X^ex)
+    n_x: int = N_X  # 6 joint angles (X^pr) + 4 hand-tip coordinates (X^ex)
 
     def __post_init__(self):
         if not self.layers:
@@ -78,7 +79,7 @@ class PVRNNConfig:
             raise ModelConfigError(f"PVRNNConfig.n_x: must be an integer >= 1, got {self.n_x}")
 
     @staticmethod
-    def paper(w: float, n_x: int = 10) -> PVRNNConfig:
+    def paper(w: float, n_x: int = N_X) -> PVRNNConfig:
         """The reference study's network: 40/4/tau 2, 20/2/tau 4, 10/1/tau 8; w, 10w, 100w."""
         return PVRNNConfig(
             layers=(

@@ -5,20 +5,25 @@ robotctl.robot.config.JOINT_NAMES order) plus the four X^ex dims (m): the view o
 mirroring the posture, through the OP2 forward kinematics (robotctl.robot.kinematics, pure
 geometry: no bus code). Primitives are smooth, start and end at a common home posture (so any
 chain of them is smooth) and stay inside the OP2 configs' joint limits. A probabilistic
-finite-state machine composes them: after A comes B with probability p_B (else C), after B or
-C comes A again; a sequence starts with A (pvrnn.md's A20B80C: p_B = 0.2).
+finite-state machine (brain.pfsm) composes them: after A comes B with probability p_b (else
+C), after B or C comes A again; a sequence starts with A (A20B80C: p_b = 0.2).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from brain.pfsm import Pfsm, parse_pfsm
+from robotctl.defaults import (
+    N_JOINTS,
+    N_SEQUENCES,
+    PFSM,
+    PRIMITIVES,
+    PRIMITIVES_PER_SEQUENCE,
+    STEPS_PER_PRIMITIVE,
+)
 from robotctl.robot.kinematics import mirrored_partner_view
 
-PRIMITIVES = ("A", "B", "C")
-STEPS_PER_PRIMITIVE = 40
-N_JOINTS = 6
-N_X = 10
 # Joint signs mirror between the arms (robotctl.robot.config): the same motion of both arms is
 # (+v, -v). Home (rad): both arms slightly forward and out, elbows bent forward.
 HOME = np.array([0.2, -0.2, 0.1, -0.1, 0.4, -0.4])
@@ -62,37 +67,25 @@ def primitive(
     return np.concatenate([q, mirrored_partner_view(q)], axis=1)
 
 
-def pfsm_labels(n_primitives: int, p_b: float, rng: np.random.Generator) -> list[str]:
-    """A primitive sequence of the P-FSM: A, then B (p_b) or C, then A, ..."""
-    labels = []
-    for i in range(n_primitives):
-        if i % 2 == 0:
-            labels.append("A")
-        else:
-            labels.append("B" if rng.random() < p_b else "C")
-    return labels
-
-
 def make_pfsm_dataset(
-    n_seq: int = 20,
-    n_primitives: int = 10,
-    p_b: float = 0.2,
+    n_seq: int = N_SEQUENCES,
+    n_primitives: int = PRIMITIVES_PER_SEQUENCE,
+    p_b: float = parse_pfsm(PFSM).p_b,
     seed: int = 0,
     steps: int = STEPS_PER_PRIMITIVE,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Sequences (n_seq, n_primitives*steps, 10), labels (same without the last axis, codes
     0/1/2 for A/B/C) and the recipe. Deterministic for a seed."""
-    if not 0.0 <= p_b <= 1.0:
-        raise ValueError(f"p_b must be a probability in [0, 1], got {p_b}")
+    pfsm = Pfsm.from_p_b(p_b)
     rng = np.random.default_rng(seed)
     X, L = [], []
     for _ in range(n_seq):
-        names = pfsm_labels(n_primitives, p_b, rng)
+        names = pfsm.sample(n_primitives, rng)
         X.append(np.concatenate([primitive(n, rng, steps) for n in names]))
         L.append(np.repeat([PRIMITIVES.index(n) for n in names], steps))
     recipe = {
         "kind": "synthetic-pfsm",
-        "pfsm": f"A{round(100 * p_b)}B{round(100 * (1 - p_b))}C",
+        "pfsm": pfsm.spec,
         "p_b": p_b,
         "n_seq": n_seq,
         "n_primitives": n_primitives,

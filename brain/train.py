@@ -28,8 +28,7 @@ from brain.checkpoint import (
 from brain.data import Normaliser, validate_sequences
 from brain.errors import BrainError, CheckpointError, ModelConfigError
 from brain.model import PVRNN, PVRNNConfig, draw_eps, free_energy, init_A
-
-DEFAULT_LR = 0.001  # pvrnn.md: Adam, lr 0.001
+from robotctl.defaults import LEARNING_RATE
 
 
 @dataclass
@@ -149,7 +148,7 @@ def train(
     out: str | Path | None = None,
     resume: str | Path | None = None,
     checkpoint_every: int = 0,
-    lr: float = DEFAULT_LR,
+    lr: float = LEARNING_RATE,
     dtype: torch.dtype = torch.float32,
     normaliser: Normaliser | None = None,
     recipe: dict | None = None,

@@ -24,12 +24,11 @@ import json
 
 import numpy as np
 
+from robotctl.defaults import BRAIN_HZ, STEPS_PER_PRIMITIVE
 from robotctl.robot.config import JOINT_NAMES, ArmGeometry
 from robotctl.robot.kinematics import XEX_NAMES, mirrored_partner_view
 from teleop.errors import EpisodeError
 
-BRAIN_HZ = 10.0
-STEPS = 40
 MIN_STEPS = 20
 SOURCES = ("observation.state", "action", "observation.master")
 X_NAMES = tuple(JOINT_NAMES) + XEX_NAMES
@@ -64,7 +63,7 @@ def resample(t: np.ndarray, x: np.ndarray, hz: float = BRAIN_HZ) -> np.ndarray:
     return out
 
 
-def time_normalise(x: np.ndarray, steps: int = STEPS) -> np.ndarray:
+def time_normalise(x: np.ndarray, steps: int = STEPS_PER_PRIMITIVE) -> np.ndarray:
     """Linear time warp of x (M, D) onto `steps` points spanning the same first..last."""
     m = len(x)
     src = np.linspace(0.0, 1.0, m)
@@ -77,7 +76,7 @@ def episode_view(
     geometry: ArmGeometry | None = None,
     *,
     hz: float = BRAIN_HZ,
-    steps: int = STEPS,
+    steps: int = STEPS_PER_PRIMITIVE,
     min_steps: int = MIN_STEPS,
     source: str = "observation.state",
     where: str = "episode",
@@ -114,5 +113,5 @@ def dataset_views(dataset, **kw) -> tuple[np.ndarray, list[str]]:
         where = f"{dataset.root}: episode {ep.index} ({ep.label})"
         views.append(episode_view(dataset.read_episode(ep.index), geom, where=where, **kw))
         labels.append(ep.label)
-    steps = kw.get("steps", STEPS)
+    steps = kw.get("steps", STEPS_PER_PRIMITIVE)
     return (np.stack(views) if views else np.zeros((0, steps, len(X_NAMES)))), labels

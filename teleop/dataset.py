@@ -27,10 +27,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from robotctl.defaults import N_JOINTS, SERVO_RATE_HZ
+from robotctl.fileio import atomic_path, atomic_write_bytes
 from teleop.errors import DatasetError
-from teleop.journal import fsync_dir
 from teleop.schema import (
-    N_JOINTS,
     RECORD_DTYPE,
     VECTOR_FIELDS,
     check_info_types,
@@ -48,21 +48,9 @@ JOURNAL_DIR = "journal"
 ROBOT_TYPE = "robotis_op2_arms"
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
-
-
 def atomic_write_parquet(path: Path, table: pa.Table) -> None:
-    sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
-    atomic_write_bytes(path, sink.getvalue().to_pybytes())
+    with atomic_path(path) as tmp:
+        pq.write_table(table, str(tmp))
 
 
 def read_parquet(path: Path) -> pa.Table:
@@ -155,7 +143,7 @@ class Dataset:
 
     # ---- opening -------------------------------------------------------------------------
     @classmethod
-    def open(cls, root: str | Path, create: bool = False, fps: int = 125) -> Dataset:
+    def open(cls, root: str | Path, create: bool = False, fps: int = int(SERVO_RATE_HZ)) -> Dataset:
         root = Path(root)
         info_path = root / "meta" / "info.json"
         if not info_path.exists():

@@ -27,20 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
+from robotctl.fileio import fsync_dir
 from teleop.errors import JournalError
 from teleop.schema import PAYLOAD_SIZE, RECORD_DTYPE, RECORD_SIZE
 
 MAGIC = b"OP2JRNL1"
 _STOP = object()
-
-
-def fsync_dir(path: Path) -> None:
-    """Make a rename/creation in `path` durable (POSIX needs the directory fsync'd)."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def pack_records(frames: list[dict]) -> bytes:

@@ -29,6 +29,7 @@ from robotctl.bus.op2_bus import Op2Bus
 from robotctl.control.controller import Controller, ControllerSettings
 from robotctl.control.pacer import Ring
 from robotctl.control.safety import CtrlState, SafetySettings
+from robotctl.defaults import N_JOINTS
 from robotctl.errors import ConfigError
 from robotctl.robot.config import RobotConfig
 from teleop.commit_worker import CommitWorker
@@ -117,7 +118,7 @@ class Recorder:
         self._stop = threading.Event()
         self.loop_error: BaseException | None = None
         self.master_misses = 0
-        self.last_master = np.full(6, math.nan)
+        self.last_master = np.full(N_JOINTS, math.nan)
         self.loop_summary: dict = {}
         self.hook_s = Ring(1 << 17)  # time of the per-cycle hook (master read, publish, journal)
         self._lock_file = WriterLock(self.ds.root)  # one writer per dataset, for the session
@@ -207,12 +208,12 @@ class Recorder:
             self.last_master = m.position
         else:  # a failed read, or one still in flight: the target holds (hold_s)
             self.master_misses += 1
-            m_ok = np.zeros(6, bool)
+            m_ok = np.zeros(N_JOINTS, bool)
         with self._lock:
             w = self._writer
             if w is None:
                 return
-            n = 6
+            n = N_JOINTS
             w.append(
                 {
                     "frame_index": self._frame,

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from robotctl.defaults import N_JOINTS, PRIMITIVES
 from robotctl.robot.config import JOINT_NAMES
 from teleop.errors import DatasetError
 
-LABELS = ("A", "B", "C")
-N_JOINTS = len(JOINT_NAMES)
+LABELS = PRIMITIVES  # an episode is one demonstration of a primitive
 
 # Per-frame vector fields: (dataset feature key, journal field, numpy dtype, meaning).
 VECTOR_FIELDS = (

@@ -12,10 +12,12 @@ import datetime as _dt
 from dataclasses import dataclass
 from pathlib import Path
 
-from teleop.brainview import BRAIN_HZ, MIN_STEPS, episode_view, geometry_from_config
+from robotctl.defaults import BRAIN_HZ
+from robotctl.fileio import fsync_dir
+from teleop.brainview import MIN_STEPS, episode_view, geometry_from_config
 from teleop.dataset import JOURNAL_DIR, Dataset, EpisodeInfo, WriterLock
 from teleop.errors import EpisodeError, EpisodeTooShort
-from teleop.journal import fsync_dir, read_journal
+from teleop.journal import read_journal
 from teleop.schema import check_label
 
 # Shortest episode worth keeping: enough for MIN_STEPS brain-rate steps.

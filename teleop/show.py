@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robotctl.defaults import BRAIN_HZ, N_JOINTS, N_XEX
 from robotctl.robot.config import JOINT_NAMES
 from robotctl.robot.kinematics import XEX_NAMES
 from teleop.brainview import dataset_views
@@ -39,8 +40,8 @@ def summary(ds) -> str:
             + (f", {rec} recovered" if rec else "")
         )
     if eps:
-        lo = np.full(6, np.inf)
-        hi = np.full(6, -np.inf)
+        lo = np.full(N_JOINTS, np.inf)
+        hi = np.full(N_JOINTS, -np.inf)
         for e in eps:
             q = ds.read_episode(e.index)["observation.state"]
             lo, hi = np.minimum(lo, q.min(0)), np.maximum(hi, q.max(0))
@@ -95,20 +96,20 @@ def plot(ds, path: Path) -> Path:
         'font-family="sans-serif">',
         f'<rect width="{width}" height="{height}" fill="white"/>',
         f'<text x="{mx}" y="20" font-size="14">{ds.root}: brain view per primitive '
-        f"(10 Hz, {views.shape[1] if len(views) else 0} steps)</text>",
+        f"({BRAIN_HZ:g} Hz, {views.shape[1] if len(views) else 0} steps)</text>",
     ]
     for col, lab in enumerate(LABELS):
         x0 = mx + col * (w + mx)
         sel = [v for v, lb in zip(views, labels, strict=True) if lb == lab]
-        joints = [(np.degrees(v[:, j]), _COLOURS[j]) for v in sel for j in range(6)]
-        hands = [(100 * v[:, 6 + j], _COLOURS[j]) for v in sel for j in range(4)]
+        joints = [(np.degrees(v[:, j]), _COLOURS[j]) for v in sel for j in range(N_JOINTS)]
+        hands = [(100 * v[:, N_JOINTS + j], _COLOURS[j]) for v in sel for j in range(N_XEX)]
         svg += _panel(x0, my + 20, w, h, joints, f"{lab} ({len(sel)}): joints", "deg")
         svg += _panel(x0, my + h + my + 20, w, h, hands, f"{lab}: partner hand tips", "cm")
     ly = height - 14
     for j, name in enumerate(JOINT_NAMES):
         svg.append(
             f'<text x="{mx + j * 150}" y="{ly}" font-size="10" fill="{_COLOURS[j]}">'
-            f"{name} / {XEX_NAMES[j] if j < 4 else ''}</text>"
+            f"{name} / {XEX_NAMES[j] if j < N_XEX else ''}</text>"
         )
     svg.append("</svg>")
     path = Path(path)

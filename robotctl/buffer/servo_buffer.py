@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from robotctl.defaults import BLEND_S, N_JOINTS
+
 log = logging.getLogger(__name__)
 
 MAX_POINTS = 100_000  # in-process limit; the socket transport has its own, smaller one
@@ -154,8 +156,8 @@ class ServoBuffer:
 
     def __init__(
         self,
-        n_joints: int = 6,
-        blend_s: float = 0.1,
+        n_joints: int = N_JOINTS,
+        blend_s: float = BLEND_S,
         decel: float | np.ndarray = 20.0,
         max_points: int = MAX_POINTS,
     ):

@@ -5,11 +5,8 @@ torch is imported inside the command functions so that `robotctl --help` stays f
 
 from __future__ import annotations
 
-import re
-
 from brain.errors import BrainError
-
-_PFSM = re.compile(r"^A(\d+)B(\d+)C$")
+from robotctl import defaults
 
 
 def parse_layers(spec: str):
@@ -77,15 +74,13 @@ def _cmd_generate(args) -> int:
 
 def _cmd_synth(args) -> int:
     from brain.data import save_sequences
+    from brain.pfsm import parse_pfsm
     from brain.synthetic import make_pfsm_dataset
 
-    m = _PFSM.match(args.pfsm)
-    if not m or int(m.group(1)) + int(m.group(2)) != 100:
-        raise BrainError(f"--pfsm {args.pfsm!r}: expected AxByC with x + y = 100, e.g. A20B80C")
     X, labels, recipe = make_pfsm_dataset(
         n_seq=args.n_seq,
         n_primitives=args.primitives,
-        p_b=int(m.group(1)) / 100.0,
+        p_b=parse_pfsm(args.pfsm).p_b,
         seed=args.seed,
         steps=args.steps_per_primitive,
     )
@@ -114,11 +109,12 @@ def register(subparsers) -> tuple[type[BaseException], ...]:
     p.add_argument("--data", required=True, help="sequences file (.npz, see brain synth)")
     p.add_argument("--w", type=float, required=True, help="meta-prior of the bottom layer")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=80000, help="total epochs (incl. resumed)")
+    p.add_argument("--epochs", type=int, default=defaults.EPOCHS,
+                   help="total epochs (incl. resumed)")  # fmt: skip
     p.add_argument("--out", required=True, help="checkpoint to write")
     p.add_argument("--resume", help="checkpoint to continue from (may equal --out)")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N")
-    p.add_argument("--lr", type=float, default=0.001, help="Adam step size")
+    p.add_argument("--lr", type=float, default=defaults.LEARNING_RATE, help="Adam step size")
     p.add_argument(
         "--layers",
         help="d:z:tau per layer bottom first (default the paper's 40:4:2,20:2:4,10:1:8); "
@@ -134,8 +130,8 @@ def register(subparsers) -> tuple[type[BaseException], ...]:
     g = subparsers.add_parser("generate", help="prior generation from a trained checkpoint")
     g.add_argument("--ckpt", required=True)
     g.add_argument("--sequence", type=int, required=True, help="training sequence k (0-based)")
-    g.add_argument("--runs", type=int, default=20)
-    g.add_argument("--steps", type=int, default=400)
+    g.add_argument("--runs", type=int, default=defaults.GENERATION_RUNS)
+    g.add_argument("--steps", type=int, default=defaults.GENERATION_STEPS)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", required=True, help="output .npz (arrays + recipe)")
     g.set_defaults(func=_cmd_generate)
@@ -145,10 +141,11 @@ def register(subparsers) -> tuple[type[BaseException], ...]:
     bs.required = True
     s = bs.add_parser("synth", help="synthetic P-FSM training sequences (no robot needed)")
     s.add_argument("--out", required=True, help="sequences file to write (.npz)")
-    s.add_argument("--pfsm", default="A20B80C", help="A20B80C or A80B20C (after A: B x%%)")
-    s.add_argument("--n-seq", type=int, default=20)
-    s.add_argument("--primitives", type=int, default=10, help="primitives per sequence")
-    s.add_argument("--steps-per-primitive", type=int, default=40)
+    s.add_argument("--pfsm", default=defaults.PFSM, help="A20B80C or A80B20C (after A: B x%%)")
+    s.add_argument("--n-seq", type=int, default=defaults.N_SEQUENCES)
+    s.add_argument("--primitives", type=int, default=defaults.PRIMITIVES_PER_SEQUENCE,
+                   help="primitives per sequence")  # fmt: skip
+    s.add_argument("--steps-per-primitive", type=int, default=defaults.STEPS_PER_PRIMITIVE)
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=_cmd_synth)
     i = bs.add_parser("info", help="summarise a checkpoint")

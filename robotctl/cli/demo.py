@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-BRAIN_DT_S = 0.1  # 10 Hz brain rate of the composed sequences
+from robotctl import defaults
 
 
 def register(sub) -> tuple[type[BaseException], ...]:
@@ -40,7 +40,8 @@ def register(sub) -> tuple[type[BaseException], ...]:
     p.add_argument("--backend", default="fast", choices=("fast", "torch"),
                    help="training backend (default fast: the compiled kernels)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--play-steps", type=int, default=80, help="generated steps to play (10 Hz)")
+    p.add_argument("--play-steps", type=int, default=80,
+                   help=f"generated steps to play ({defaults.BRAIN_HZ:g} Hz)")  # fmt: skip
     p.set_defaults(func=cmd_demo)
     return ()
 
@@ -66,7 +67,7 @@ def write_play_trajectory(generated: Path, out: Path, steps: int, joint_names) -
 
     X, _ = load_generated(generated)
     q = X[0, :steps, : len(joint_names)].astype(np.float64)
-    t = np.arange(len(q)) * BRAIN_DT_S
+    t = np.arange(len(q)) * defaults.BRAIN_DT_S
     np.savez(out, t=t, q=q, joint_names=np.array(joint_names))
     return out
 
@@ -99,10 +100,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
           "--seed", str(args.seed), "--log-dir", str(out / "record_runlog")])  # fmt: skip
     print(f"   {time.monotonic() - t:.1f} s")
 
-    t = _stage(3, "dataset summary and P-FSM training sequences (A20B80C)")
+    t = _stage(3, f"dataset summary and P-FSM training sequences ({defaults.PFSM})")
     _run(["dataset", "show", "--dataset", str(dataset), "--plot", str(out / "demos.svg")])
-    _run(["dataset", "compose", "--dataset", str(dataset), "--pfsm", "A20B80C", "--length",
-          "400", "--samples", "20", "--seed", str(args.seed), "--out", str(seqs)])  # fmt: skip
+    _run(["dataset", "compose", "--dataset", str(dataset), "--pfsm", defaults.PFSM,
+          "--seed", str(args.seed), "--out", str(seqs)])  # fmt: skip
     print(f"   {time.monotonic() - t:.1f} s")
 
     t = _stage(4, f"train a PV-RNN (w={args.w}, {args.epochs} epochs, {args.backend} backend)")

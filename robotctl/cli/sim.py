@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from robotctl.errors import ConfigError
+from robotctl.fileio import atomic_write_text
 
 
 def register(sub) -> tuple[type[BaseException], ...]:
@@ -120,10 +121,10 @@ def run_sim(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        ports_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = ports_file.with_name(ports_file.name + f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"pid": os.getpid(), "ports": server.ports}, indent=1))
-        os.replace(tmp, ports_file)  # readers never see a half-written file
+        # atomic: readers never see a half-written file
+        atomic_write_text(
+            ports_file, json.dumps({"pid": os.getpid(), "ports": server.ports}, indent=1)
+        )
         written = True
         for name, path in server.ports.items():
             print(f"{name}: {path}")

@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+from robotctl import defaults
 from teleop.errors import TeleopError
 
 
@@ -54,8 +55,10 @@ def register(sub) -> tuple[type[BaseException], ...]:
     c = dsub.add_parser("compose", help="P-FSM training sequences from recorded episodes")
     c.add_argument("--dataset", required=True)
     c.add_argument("--pfsm", required=True, help="A20B80C or A80B20C (A<pB>B<pC>C)")
-    c.add_argument("--length", type=int, default=400, help="steps per sequence (default 400)")
-    c.add_argument("--samples", type=int, default=20, help="number of sequences (default 20)")
+    c.add_argument("--length", type=int, default=defaults.SEQUENCE_STEPS,
+                   help="steps per sequence (default %(default)s)")  # fmt: skip
+    c.add_argument("--samples", type=int, default=defaults.N_SEQUENCES,
+                   help="number of sequences (default %(default)s)")  # fmt: skip
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--out", required=True, help="sequences file (.npz)")
     c.add_argument("--source", default="observation.state",

@@ -42,6 +42,7 @@ from robotctl.control.pacer import (
 )
 from robotctl.control.robot_loop import RobotLoop
 from robotctl.control.safety import CtrlState, EStop, SafetySettings
+from robotctl.defaults import BLEND_S, RATE_HZ_MAX, RATE_HZ_MIN
 from robotctl.errors import ConfigError
 from robotctl.ports import resolve_port
 from robotctl.robot.config import RobotConfig
@@ -50,7 +51,7 @@ from robotctl.robot.config import RobotConfig
 @dataclass(frozen=True)
 class ControllerSettings:
     rate_hz: float | None = None  # None: the robot configs' rate_hz (which must agree)
-    blend_s: float = 0.1  # cross-fade when a new trajectory supersedes the old
+    blend_s: float = BLEND_S  # cross-fade when a new trajectory supersedes the old
     underrun_decel: float = 20.0  # rad/s^2: deceleration to a hold on buffer underrun
     spin_s: float = 0.0005  # busy-wait this much before each deadline
     late_start_fraction: float = 0.5  # after an overrun: start late, or skip that deadline
@@ -92,8 +93,10 @@ class Controller:
         if s.rate_hz is None and len(rates) > 1:
             raise ConfigError(f"controller: robot configs disagree on rate_hz {sorted(rates)}")
         self.rate_hz = s.rate_hz or rates.pop()
-        if not 1.0 <= self.rate_hz <= 1000.0:
-            raise ConfigError(f"controller: rate_hz must be 1..1000, got {self.rate_hz}")
+        if not RATE_HZ_MIN <= self.rate_hz <= RATE_HZ_MAX:
+            raise ConfigError(
+                f"controller: rate_hz must be {RATE_HZ_MIN:g}..{RATE_HZ_MAX:g}, got {self.rate_hz}"
+            )
         if not 0.0 <= s.late_start_fraction < 1.0:
             raise ConfigError(
                 f"controller: late_start_fraction must be in [0, 1), got {s.late_start_fraction}"

@@ -7,7 +7,7 @@ a log explains itself afterwards.
 
 Durability: a Parquet file is unreadable until its footer is written, so the writer does
 not stream into one open file. Each block becomes a complete small Parquet file in
-`<log>.parts/` (written under a temporary name, then renamed: a part is whole or absent),
+`<log>.parts/` (written atomically with robotctl.fileio: a part is whole or absent),
 and close() merges the parts, one row group each, into `<log>` and removes them. A run
 killed with kill -9 leaves the parts: `read_run_log(<log>)` reads them instead, losing at
 most the rows of the last block not yet handed over (`rows_per_group` cycles, 4 s at
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import collections
 import json
-import os
 import queue
 import shutil
 import threading
@@ -29,6 +28,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from robotctl.fileio import atomic_path
 
 META_KEY = b"robotctl.meta"
 FORMAT = "robotctl-runlog/1"
@@ -124,10 +125,8 @@ class RunLogWriter:
             self._n = 0
 
     def _write_part(self, table: pa.Table) -> None:
-        final = self.parts / f"{self._n_parts:06d}.parquet"
-        tmp = final.with_suffix(".tmp")
-        pq.write_table(table, str(tmp), compression="zstd")
-        os.replace(tmp, final)
+        with atomic_path(self.parts / f"{self._n_parts:06d}.parquet") as tmp:
+            pq.write_table(table, str(tmp), compression="zstd")
         self._n_parts += 1
         self.rows_durable += table.num_rows
 
@@ -168,13 +167,15 @@ class RunLogWriter:
                 f"before are in {self.parts})"
             ) from self._error
         try:
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            with pq.ParquetWriter(str(tmp), self.schema, compression="zstd") as w:
+            # durable before the parts go: a power cut leaves one or the other
+            with (
+                atomic_path(self.path) as tmp,
+                pq.ParquetWriter(str(tmp), self.schema, compression="zstd") as w,
+            ):
                 for part in _part_files(self.parts):
                     table = pq.read_table(str(part))
                     if table.num_rows:
                         w.write_table(table)  # one row group per block
-            os.replace(tmp, self.path)
         except (OSError, pa.ArrowException) as e:
             raise OSError(
                 f"run log {self.path}: merging the parts failed: {e} (they stay in {self.parts}"

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from robotctl.defaults import RATE_HZ_MAX, RATE_HZ_MIN, SERVO_RATE_HZ
 from robotctl.errors import ConfigError
 from robotctl.robot.control_table import CM_ID
 
@@ -99,7 +100,7 @@ class RobotConfig:
     retries: int
     joints: tuple[JointConfig, ...]
     geometry: ArmGeometry
-    rate_hz: float = 125.0
+    rate_hz: float = SERVO_RATE_HZ
     source: str = "<memory>"
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -255,9 +256,9 @@ def parse_robot_config(data: dict[str, Any], source: str = "<memory>") -> RobotC
     retries = r.get(data, "retries", int, "", 2)
     if not 0 <= retries <= 10:
         raise r.fail("retries", f"must be 0..10, got {retries}")
-    rate = r.get(data, "rate_hz", float, "", 125.0)
-    if not 1.0 <= rate <= 1000.0:
-        raise r.fail("rate_hz", f"must be 1..1000 Hz, got {rate}")
+    rate = r.get(data, "rate_hz", float, "", SERVO_RATE_HZ)
+    if not RATE_HZ_MIN <= rate <= RATE_HZ_MAX:
+        raise r.fail("rate_hz", f"must be {RATE_HZ_MIN:g}..{RATE_HZ_MAX:g} Hz, got {rate}")
 
     defaults = data.get("defaults", {})
     if not isinstance(defaults, dict):

@@ -55,7 +55,9 @@ def test_cli_synth_train_resume_generate(tmp_path, capsys):
 
 def test_cli_reports_bad_input_as_one_line_errors(tmp_path, capsys):
     assert main(["brain", "synth", "--out", str(tmp_path / "x.npz"), "--pfsm", "A20B70C"]) == 2
-    assert "expected AxByC with x + y = 100" in capsys.readouterr().err
+    assert "P-FSM spec 'A20B70C': the percentages after A must add up to 100" in (
+        capsys.readouterr().err
+    )
     args = ["train", "--data", str(tmp_path / "none.npz"), "--w", "1", "--out", "c.pt"]
     assert main(args) == 2
     assert "no such sequences file" in capsys.readouterr().err

@@ -5,7 +5,8 @@ import pytest
 from teleop_helpers import demo_frames
 
 from brain.data import load_sequences
-from teleop.compose import compose, compose_dataset, parse_pfsm
+from brain.errors import PfsmError
+from teleop.compose import compose, compose_dataset
 from teleop.dataset import Dataset
 from teleop.journal import JournalWriter
 from teleop.session import commit_journal, journal_header, next_journal
@@ -83,8 +84,13 @@ def test_teleop_compose_dataset_file(tmp_path):
     assert jump.shape == (20, 9, 6) and jump.max() < 0.02
 
 
-def test_teleop_parse_pfsm():
-    assert parse_pfsm("A20B80C")["A"] == {"B": 0.2, "C": 0.8}
+def test_teleop_compose_refuses_a_bad_pfsm(tmp_path):
+    """brain.pfsm parses the spec (tests/brain/test_brain_pfsm.py has the cases); a bad one
+    fails before any episode is read, naming the spec."""
+    views = np.zeros((3, 40, 10))
     for bad in ("A20B70C", "B20A80C", "A2080C", "", "a20b80c"):
-        with pytest.raises(Exception, match="pfsm"):
-            parse_pfsm(bad)
+        with pytest.raises(PfsmError, match=f"P-FSM spec {bad!r}"):
+            compose(views, list("ABC"), bad, 40, 1, seed=0)
+    with pytest.raises(PfsmError, match="must add up to 100"):
+        compose_dataset(object(), "A20B70C", 40, 1, 0, tmp_path / "x.npz")
+    assert not (tmp_path / "x.npz").exists()
