@@ -15,7 +15,6 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from brain.checkpoint import (
@@ -254,8 +253,3 @@ def trained_A(ckpt: dict, k: int) -> tuple[list[torch.Tensor], list[torch.Tensor
     if not 0 <= k < n:
         raise BrainError(f"sequence {k} out of range: the checkpoint has {n} training sequences")
     return [a[k : k + 1] for a in ckpt["A_mu"]], [a[k : k + 1] for a in ckpt["A_logsigma"]]
-
-
-def numpy_history(ckpt: dict) -> dict[str, np.ndarray]:
-    h = ckpt["history"]
-    return {"F": np.array(h["F"]), "rec": np.array(h["rec"]), "kl": np.array(h["kl"])}

@@ -21,15 +21,6 @@ class BusCorrupt(BusError):
     """A status packet arrived damaged (checksum, length, wrong ID)."""
 
 
-class ServoError(BusError):
-    """A servo answered with error bits set."""
-
-    def __init__(self, message: str, servo_id: int, error: int):
-        super().__init__(message)
-        self.servo_id = servo_id
-        self.error = error
-
-
 class LimitError(RobotctlError):
     """A command outside the configured joint limits was refused."""
 

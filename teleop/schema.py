@@ -45,18 +45,13 @@ def features(fps: float) -> dict:
     del fps  # same features at any rate; kept in the signature for symmetry with info.json
     names = list(JOINT_NAMES)
     f = {key: {"dtype": dt, "shape": [N_JOINTS], "names": names} for key, _, dt, _ in VECTOR_FIELDS}
+    # measured monotonic time since the episode's first frame (s)
     f["observation.time"] = {"dtype": "float64", "shape": [1], "names": None}
-    for key in ("timestamp",):
-        f[key] = {"dtype": "float32", "shape": [1], "names": None}
+    # frame_index / fps: LeRobot's nominal frame time (s)
+    f["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
     for key in ("frame_index", "episode_index", "index", "task_index"):
         f[key] = {"dtype": "int64", "shape": [1], "names": None}
     return f
-
-
-DESCRIPTIONS = {key: text for key, _, _, text in VECTOR_FIELDS} | {
-    "observation.time": "measured monotonic time since the episode's first frame (s)",
-    "timestamp": "frame_index / fps (LeRobot's nominal frame time, s)",
-}
 
 
 def check_label(label: str, where: str = "label") -> str:

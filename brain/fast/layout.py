@@ -57,11 +57,6 @@ class Layout:
         """Columns of the fused matrix: Dtot rounded up so vector loops have no remainder."""
         return _pad(self.d_total)
 
-    @property
-    def r_pad(self) -> int:
-        """Rows of the fused matrix: Dtot recurrent + 2 Z prior + n_x output rows, rounded up."""
-        return _pad(self.d_total + 2 * self.z_total + int(self.glob[G_NX]))
-
     def z_rows(self) -> np.ndarray:
         """(Z, 2) int64: the unit range [doff, doff + d) of the layer each latent feeds."""
         out = np.zeros((self.z_total, 2), dtype=np.int64)

@@ -59,8 +59,6 @@ import numpy as np
 from robotctl.robot.config import JOINT_NAMES, ArmGeometry
 
 SIDES = ("r", "l")
-# Points of one arm chain, in order, as returned by `arm_points`.
-ARM_POINTS = ("shoulder_pitch", "shoulder_roll", "elbow", "hand")
 # Index of each joint in a posture vector (the order of robotctl.robot.config.JOINT_NAMES).
 _IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
 # The four X^ex dimensions, in order.
@@ -95,7 +93,8 @@ def _rot(axis: str, sign: float, angle: np.ndarray) -> np.ndarray:
 
 
 def arm_points(q, geometry: ArmGeometry | None = None, side: str = "r") -> dict[str, np.ndarray]:
-    """Body-frame positions (N, 3) (or (3,) for one posture) of one arm's joints and hand tip."""
+    """Body-frame positions (N, 3) (or (3,) for one posture) of one arm's joints and hand tip:
+    {"shoulder_pitch", "shoulder_roll", "elbow", "hand"}, in chain order."""
     g = geometry or ArmGeometry()
     if side not in SIDES:
         raise ValueError(f"side must be 'r' or 'l', got {side!r}")

@@ -92,11 +92,6 @@ def rms_tracking_error(log, after_s: float = 0.0) -> np.ndarray:
     return np.sqrt(np.mean(e * e, axis=0))
 
 
-def first_time(log, cond: np.ndarray) -> float | None:
-    idx = np.flatnonzero(cond)
-    return float(log["t"][idx[0]]) if len(idx) else None
-
-
 def first_cycle_past(log, t_ref: float, limit: float) -> int:
     """Index of the first logged cycle more than `limit` s after t_ref: the cycle in which
     a watchdog with that limit must act. Deadlines are checked in cycles, not wall time, so
