@@ -25,6 +25,7 @@ from dynamixel_sdk import (
 from dynamixel_sdk.protocol1_packet_handler import PKT_ERROR, PKT_ID, PKT_LENGTH, PKT_PARAMETER0
 
 from robotctl.bus.serial_port import (
+    BITS_PER_BYTE,
     MAX_RETURN_DELAY_S,
     LinkPortHandler,
     Protocol1BulkRead,
@@ -135,7 +136,7 @@ class DxlLink:
     def flush(self) -> None:
         """Discard pending input, including a status packet still arriving (late or stray)."""
         self.stats.flushes += 1
-        self.discard_input(max(20 * 10.0 / self.baud, 2e-4))  # 20 byte times of silence
+        self.discard_input(max(20 * BITS_PER_BYTE / self.baud, 2e-4))  # 20 byte times of silence
 
     def discard_input(self, quiet_s: float) -> None:
         """Read and drop input until nothing has arrived for `quiet_s` (at most 20 ms)."""

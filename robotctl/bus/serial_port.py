@@ -26,6 +26,8 @@ from dynamixel_sdk import GroupBulkRead, PortHandler
 
 # Before configure() the return delay is whatever is in EEPROM: allow the register's maximum.
 MAX_RETURN_DELAY_S = 254 * 2e-6
+# 8N1 framing on the Dynamixel bus: a start bit, eight data bits and a stop bit per byte.
+BITS_PER_BYTE = 10
 USB_SERIAL_SYSFS = Path("/sys/bus/usb-serial/devices")
 
 
@@ -74,7 +76,7 @@ class LinkPortHandler(PortHandler):
         )
         self.is_open = True
         self.ser.reset_input_buffer()
-        self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
+        self.tx_time_per_byte = (1000.0 / self.baudrate) * BITS_PER_BYTE  # ms
         return True
 
     def getCurrentTime(self):
