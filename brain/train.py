@@ -15,7 +15,6 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from brain.checkpoint import (
@@ -28,8 +27,7 @@ from brain.checkpoint import (
 from brain.data import Normaliser, validate_sequences
 from brain.errors import BrainError, CheckpointError, ModelConfigError
 from brain.model import PVRNN, PVRNNConfig, draw_eps, free_energy, init_A
-
-DEFAULT_LR = 0.001  # docs/pvrnn.md: Adam, lr 0.001
+from robotctl.defaults import LEARNING_RATE
 
 
 @dataclass
@@ -149,7 +147,7 @@ def train(
     out: str | Path | None = None,
     resume: str | Path | None = None,
     checkpoint_every: int = 0,
-    lr: float = DEFAULT_LR,
+    lr: float = LEARNING_RATE,
     dtype: torch.dtype = torch.float32,
     normaliser: Normaliser | None = None,
     recipe: dict | None = None,
@@ -255,8 +253,3 @@ def trained_A(ckpt: dict, k: int) -> tuple[list[torch.Tensor], list[torch.Tensor
     if not 0 <= k < n:
         raise BrainError(f"sequence {k} out of range: the checkpoint has {n} training sequences")
     return [a[k : k + 1] for a in ckpt["A_mu"]], [a[k : k + 1] for a in ckpt["A_logsigma"]]
-
-
-def numpy_history(ckpt: dict) -> dict[str, np.ndarray]:
-    h = ckpt["history"]
-    return {"F": np.array(h["F"]), "rec": np.array(h["rec"]), "kl": np.array(h["kl"])}

@@ -74,7 +74,9 @@ def register(sub) -> tuple[type[BaseException], ...]:
 
     add_settings_args(p)
     p.set_defaults(func=cmd_dyad)
-    return (DyadError,)
+    from robotctl.cli.dyad_report import ReportError
+
+    return (DyadError, ReportError)
 
 
 def cmd_dyad(args) -> int:

@@ -1,0 +1,196 @@
+"""`robotctl dyad report RUN`: the summary table and figures of a dyad run, from its logs alone.
+
+Reads the run folder written by `robotctl dyad` (manifest.json, each robot's servo-rate log
+and brain-rate log) and writes, next to them:
+
+- report.md: per robot brain rate, step latency, merged steps, underruns, missed deadlines
+  and the age of the target the servo loop served;
+- joints.png: both robots' measured joints on one time axis (brain steps from t0);
+- xex.png: per robot, X^ex observed vs the X^ex its brain predicted for that step;
+- kl.png: KL per layer (raw, per unit summed over the window) over time, both robots;
+- latency.png: histogram of the step latency (observation measured -> intention published).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from robotctl.errors import RobotctlError
+from robotctl.robot.config import JOINT_NAMES
+from robotctl.robot.kinematics import XEX_NAMES
+
+
+class ReportError(RobotctlError):
+    pass
+
+
+def _col(table, name) -> np.ndarray:
+    """A scalar column as a numpy array."""
+    return table.column(name).to_numpy()
+
+
+def _fixed(table, name) -> np.ndarray:
+    """A fixed-size-list column as (n, width) float64."""
+    return np.asarray(table.column(name).to_pylist(), dtype=np.float64)
+
+
+def load_run(run: str | Path) -> dict:
+    from brain.steplog import read_step_log
+    from robotctl.control.runlog import read_run_log
+
+    run = Path(run)
+    mf = run / "manifest.json"
+    if not mf.exists():
+        raise ReportError(f"{run}: not a dyad run folder (no manifest.json)")
+    try:
+        manifest = json.loads(mf.read_text())
+    except ValueError as e:
+        raise ReportError(f"{mf}: not valid JSON: {e}") from None
+    robots = {}
+    for r in manifest["robots"]:
+        try:
+            servo = read_run_log(run / r["servo_log"])
+        except (OSError, ValueError) as e:
+            raise ReportError(f"{run / r['servo_log']}: unreadable servo log: {e}") from None
+        try:
+            brain, meta = read_step_log(run / r["brain_log"])
+        except (OSError, ValueError) as e:
+            raise ReportError(f"{run / r['brain_log']}: unreadable brain log: {e}") from None
+        robots[r["name"]] = {"info": r, "servo": servo, "brain": brain, "brain_meta": meta}
+    summary = {}
+    if (run / "summary.json").exists():
+        summary = json.loads((run / "summary.json").read_text())
+    return {"run": run, "manifest": manifest, "robots": robots, "summary": summary}
+
+
+def target_age(servo_t: np.ndarray, t_pub: np.ndarray, t_obs: np.ndarray, t0: float):
+    """Per servo cycle after t0: seconds since the trajectory in effect was published, and
+    since the observation it was inferred from was measured (NaN before the first one)."""
+    order = np.argsort(t_pub)
+    t_pub, t_obs = t_pub[order], t_obs[order]
+    sel = servo_t >= t0
+    t = servo_t[sel]
+    i = np.searchsorted(t_pub, t, side="right") - 1
+    ok = i >= 0
+    age_pub = np.full(len(t), np.nan)
+    age_obs = np.full(len(t), np.nan)
+    age_pub[ok] = t[ok] - t_pub[i[ok]]
+    age_obs[ok] = t[ok] - t_obs[i[ok]]
+    return age_pub, age_obs
+
+
+def _stats_ms(v) -> str:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return "- / - / -"
+    return f"{1e3 * np.median(v):.1f} / {1e3 * np.percentile(v, 99):.1f} / {1e3 * v.max():.1f}"
+
+
+def report(run: str | Path) -> list[str]:
+    """Write report.md and the figures into the run folder; returns the report's lines."""
+    d = load_run(run)
+    t0 = d["manifest"]["t0"]
+    hz = d["manifest"]["brain_hz"]
+    lines = [f"# Dyad run {d['run'].name}", ""]
+    if d["summary"]:
+        lines += [f"Outcome: {d['summary'].get('outcome')}", ""]
+    lines += [
+        "| robot | brain steps | brain rate (Hz) | latency med / p99 / max (ms) | merged steps "
+        "| underruns | missed deadlines | target age med / p99 / max (ms) | recovered log |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in d["robots"].items():
+        b, s = r["brain"], r["servo"]
+        steps = _col(b, "step") if b.num_rows else np.zeros(0)
+        lat = _col(b, "latency_s") if b.num_rows else np.zeros(0)
+        consumed = _col(b, "consumed") if b.num_rows else np.zeros(0)
+        span = (steps[-1] - steps[0]) / hz if len(steps) > 1 else 0.0
+        rate = (len(steps) - 1) / span if span > 0 else 0.0
+        age_pub, _ = (
+            target_age(s["t"], _col(b, "t_published"), _col(b, "t_obs"), t0)
+            if b.num_rows
+            else (np.zeros(0), None)
+        )
+        und = int(s["underruns"][-1]) if len(s) else 0
+        miss = int(s["missed_deadlines"][-1]) if len(s) else 0
+        rec = bool(r["brain_meta"].get("recovered")) or bool(s.meta.get("recovered"))
+        lines.append(
+            f"| {name} | {len(steps)} | {rate:.2f} | {_stats_ms(lat)} | "
+            f"{int(np.sum(consumed > 1))} | {und} | {miss} | {_stats_ms(age_pub)} | {rec} |"
+        )
+    lines.append("")
+    figs = _figures(d, t0, hz)
+    lines += [f"![{p.stem}]({p.name})" for p in figs]
+    (d["run"] / "report.md").write_text("\n".join(lines) + "\n")
+    return lines + [f"report: {d['run'] / 'report.md'}"]
+
+
+def _figures(d: dict, t0: float, hz: float) -> list[Path]:
+    from robotctl.plotting import colour, figure, save_png
+
+    run = d["run"]
+    names = list(d["robots"])
+    out = []
+    # joints of both robots on one time axis
+    fig, axes = figure(len(names), 1, title="Measured joints (t = 0: brain step 0)",
+                       panel_in=(10, 2.8), sharex=True)  # fmt: skip
+    for ax, name in zip(axes[:, 0], names, strict=True):
+        s = d["robots"][name]["servo"]
+        t = s["t"] - t0
+        for j, jn in enumerate(JOINT_NAMES):
+            ax.plot(t, np.degrees(s["measured"][:, j]), color=colour(j), lw=0.9, label=jn)
+        ax.set_ylabel(f"{name} (deg)")
+        ax.axvline(0, color="k", lw=0.5, ls=":")
+    axes[0, 0].legend(ncol=6, fontsize=7, loc="upper left")
+    axes[-1, 0].set_xlabel("time (s)")
+    out.append(save_png(fig, run / "joints.png"))
+    # observed vs predicted X^ex
+    fig, axes = figure(len(names), 1, title="X^ex: observed (solid) vs predicted (dashed)",
+                       panel_in=(10, 2.8), sharex=True)  # fmt: skip
+    for ax, name in zip(axes[:, 0], names, strict=True):
+        b = d["robots"][name]["brain"]
+        if not b.num_rows:
+            continue
+        k = _col(b, "step")
+        obs = _fixed(b, "observation")
+        pred = _fixed(b, "predicted_x")[:, len(JOINT_NAMES) :]  # for step k + 1
+        for i, xn in enumerate(XEX_NAMES):
+            ax.plot(k / hz, obs[:, i], color=colour(i), lw=1.0, label=xn)
+            ax.plot((k + 1) / hz, pred[:, i], color=colour(i), lw=1.0, ls="--")
+        ax.set_ylabel(f"{name} sees (m)")
+    axes[0, 0].legend(ncol=4, fontsize=7, loc="upper left")
+    axes[-1, 0].set_xlabel("time (s)")
+    out.append(save_png(fig, run / "xex.png"))
+    # KL per layer
+    fig, axes = figure(1, len(names), title="KL per layer (raw, summed over the window)",
+                       sharey=True)  # fmt: skip
+    for ax, name in zip(axes[0], names, strict=True):
+        b = d["robots"][name]["brain"]
+        if not b.num_rows:
+            continue
+        k = _col(b, "step")
+        kl = _fixed(b, "kl_raw")
+        for l in range(kl.shape[1]):
+            ax.semilogy(k / hz, np.maximum(kl[:, l], 1e-12), color=colour(l), label=f"layer {l}")
+        ax.set_title(name)
+        ax.set_xlabel("time (s)")
+    axes[0, 0].legend(fontsize=7)
+    out.append(save_png(fig, run / "kl.png"))
+    # latency histogram
+    fig, axes = figure(1, 1, title="Brain step latency (observation measured -> published)")
+    ax = axes[0, 0]
+    for i, name in enumerate(names):
+        b = d["robots"][name]["brain"]
+        if b.num_rows:
+            lat = 1e3 * _col(b, "latency_s")
+            ax.hist(lat, bins=40, alpha=0.6, color=colour(i), label=name)
+    ax.axvline(1e3 / hz, color="k", lw=0.8, ls=":", label="brain period")
+    ax.set_xlabel("latency (ms)")
+    ax.set_ylabel("steps")
+    ax.legend(fontsize=7)
+    out.append(save_png(fig, run / "latency.png"))
+    return out
