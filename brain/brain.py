@@ -27,12 +27,12 @@ from brain.errors import BrainError
 from brain.inference import InferenceResult, SlidingWindowInference
 from brain.model import zero_eps
 from brain.settings import BrainSettings
+from robotctl.defaults import N_JOINTS as N_PR  # X^pr: the robot's own joint angles (rad)
+from robotctl.defaults import N_X
+from robotctl.defaults import N_XEX as N_EX  # X^ex: the partner's hand tips as it sees them (m)
 from robotctl.robot.config import JOINT_NAMES
 from robotctl.robot.kinematics import XEX_NAMES
 
-N_PR = len(JOINT_NAMES)  # X^pr: the robot's own joint angles (rad)
-N_EX = len(XEX_NAMES)  # X^ex: the partner's hand tips as the robot sees them (m)
-N_X = N_PR + N_EX
 XEX_MASK = np.array([False] * N_PR + [True] * N_EX)
 
 

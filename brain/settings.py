@@ -7,17 +7,17 @@ import argparse
 from dataclasses import asdict, dataclass
 
 from brain.errors import BrainError
-from robotctl.defaults import BRAIN_HZ
+from robotctl.defaults import BRAIN_HZ, HORIZON, ITERATIONS, WINDOW
 
 
 @dataclass(frozen=True)
 class BrainSettings:
     """Sliding-window inference of a live brain; the defaults are the study's settings."""
 
-    window: int = 70  # steps (7 s at 10 Hz)
-    iterations: int = 200  # Adam steps on the window's A per brain step
+    window: int = WINDOW  # steps (7 s at 10 Hz)
+    iterations: int = ITERATIONS  # Adam steps on the window's A per brain step
     lr: float = 0.05
-    horizon: int = 10  # steps of intention published ahead (1 s at 10 Hz)
+    horizon: int = HORIZON  # steps of intention published ahead (1 s at 10 Hz)
     seed: int = 0
     sample: bool = True  # noise in the iterations and the rollout (the study's setting)
     backend: str = "fast"
