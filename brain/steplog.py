@@ -14,13 +14,14 @@ read_step_log() reads instead (meta["recovered"] = True), losing at most one blo
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from robotctl.fileio import atomic_path
 
 META_KEY = b"brain.meta"
 FORMAT = "brain-steplog/1"
@@ -96,9 +97,8 @@ class StepLogWriter:
         if not self.rows:
             return
         part = self.parts / f"part-{self.blocks:06d}.parquet"
-        tmp = part.with_suffix(".tmp")
-        pq.write_table(_table(self.rows, self.meta), tmp)
-        os.replace(tmp, part)
+        with atomic_path(part) as tmp:
+            pq.write_table(_table(self.rows, self.meta), tmp)
         self.blocks += 1
         self.written += len(self.rows)
         self.rows = []
@@ -109,7 +109,6 @@ class StepLogWriter:
         if extra_meta:
             self.meta.update(extra_meta)
         files = sorted(self.parts.glob("part-*.parquet"))
-        tmp = self.path.with_suffix(self.path.suffix + ".tmp")
         if files:
             table = pa.concat_tables([pq.read_table(f) for f in files])
             table = table.replace_schema_metadata({META_KEY: json.dumps(self.meta).encode()})
@@ -117,8 +116,8 @@ class StepLogWriter:
             table = pa.table({"step": pa.array([], pa.int64())}).replace_schema_metadata(
                 {META_KEY: json.dumps(self.meta).encode()}
             )
-        pq.write_table(table, tmp)
-        os.replace(tmp, self.path)
+        with atomic_path(self.path) as tmp:
+            pq.write_table(table, tmp)
         shutil.rmtree(self.parts)
         return self.path
 

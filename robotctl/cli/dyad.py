@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from robotctl.errors import RobotctlError
+from robotctl.fileio import atomic_write_text
 
 READY_TIMEOUT_S = 300.0  # a worker's load + warm-up; the first run after an edit compiles
 MOVE_SPEED = 0.5  # rad/s: the move to the first postures (the slew clamp applies on top)
@@ -307,7 +308,7 @@ class DyadRun:
                 sim.stop()
             shutil.rmtree(private, ignore_errors=True)
         summary = self._summary(ctrl, tap, outcome)
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        atomic_write_text(self.out / "summary.json", json.dumps(summary, indent=2, default=str))
         return summary
 
     def _move_to_first_postures(self, ctrl) -> float:
@@ -357,7 +358,7 @@ class DyadRun:
             ],
             "sim": self.sim_enabled,
         }
-        (self.out / "manifest.json").write_text(json.dumps(m, indent=2))
+        atomic_write_text(self.out / "manifest.json", json.dumps(m, indent=2))
 
     def _summary(self, ctrl, tap, outcome: str) -> dict:
         robots = {}
