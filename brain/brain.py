@@ -77,6 +77,7 @@ class Brain:
         self.inference = self._new_inference(s.seed)
         self.next_step = 0  # the brain step the next window entry is for
         self._stale_pending = 0  # stale observations seen in calls that took no step
+        self.stale_dropped = 0  # every stale observation so far (taken step or not)
 
     def _new_inference(self, seed: int) -> SlidingWindowInference:
         s = self.settings
@@ -118,6 +119,7 @@ class Brain:
                 stale += 1
                 continue
             fresh[k] = np.asarray(v, dtype=np.float64).reshape(N_EX)
+        self.stale_dropped += stale
         if not fresh:
             self._stale_pending += stale
             return None

@@ -111,7 +111,7 @@ def serve(a) -> int:
             "pid": os.getpid(),
         },  # fmt: skip
     )
-    steps = merged = stale = publish_failed = 0
+    steps = merged = publish_failed = 0
     try:
         while not stop.flag:
             if not rx.wait(0.2):
@@ -122,8 +122,7 @@ def serve(a) -> int:
             if not obs:
                 continue
             bs = brain.step([(o.step, o.values) for o in obs])
-            if bs is None:
-                stale += len(obs)
+            if bs is None:  # all stale: the brain counts them (brain.stale_dropped)
                 continue
             t_obs = max(o.t for o in obs if o.step == bs.step)
             times = t0 + bs.times_steps * dt
@@ -136,14 +135,13 @@ def serve(a) -> int:
             log.add(step_row(bs, t_obs, t_pub, published))
             steps += 1
             merged += bs.consumed > 1
-            stale += bs.stale
             kl = [float(v) for v in bs.result.kl]
             _say(event="step", robot=a.robot, step=bs.step, latency_s=t_pub - t_obs,
                  consumed=bs.consumed, kl=kl, F=bs.result.F, published=published)  # fmt: skip
     finally:
         rx.close()
         producer.close()
-        summary = {"steps": steps, "merged_steps": merged, "stale": stale,
+        summary = {"steps": steps, "merged_steps": merged, "stale": brain.stale_dropped,
                    "publish_failed": publish_failed, "rejected_obs": rx.rejected}  # fmt: skip
         log.close({"summary": summary})
         _say(event="stopped", robot=a.robot, **summary)

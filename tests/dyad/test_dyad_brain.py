@@ -118,6 +118,8 @@ def test_stale_observations_are_dropped_and_counted(ckpt):
     same(bs.result, clean.step([(4, obs(4))]).result)
     assert brain.step([]) is None
     assert brain.step([(5, obs(5))]).stale == 0  # each stale observation counted once
+    assert brain.step([(2, obs(2))]) is None
+    assert brain.stale_dropped == 5  # the running total, also of those no step reported yet
 
 
 def test_intention_is_stamped_with_the_steps_it_is_for(ckpt):
