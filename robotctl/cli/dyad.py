@@ -120,11 +120,13 @@ class WorkerHandle:
     steps: int = 0
     latencies: list = field(default_factory=list)
     consumed_gt1: int = 0
+    first_step: int | None = None
     last_step: dict = field(default_factory=dict)
     stopped: dict | None = None
     exit_code: int | None = None
     died_at: float | None = None
     events: queue.Queue = field(default_factory=queue.Queue)
+    reader: threading.Thread | None = None
 
     def read(self) -> None:
         """Reader thread: the worker's JSON lines; EOF = the worker is gone."""
@@ -138,6 +140,8 @@ class WorkerHandle:
                 self.steps += 1
                 self.latencies.append(msg["latency_s"])
                 self.consumed_gt1 += msg["consumed"] > 1
+                if self.first_step is None:
+                    self.first_step = msg["step"]
                 self.last_step = msg
             elif ev == "ready":
                 self.ready = msg
@@ -158,6 +162,11 @@ class WorkerHandle:
         except (BrokenPipeError, ValueError, OSError):
             pass  # it died; its reader thread records that
 
+    def terminate(self) -> None:
+        """SIGTERM (it flushes its log and exits); stop() waits for it."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+
     def stop(self, timeout: float = 10.0) -> None:
         """SIGTERM, then SIGKILL by PID if it does not end in `timeout` s."""
         if self.proc.poll() is None:
@@ -170,6 +179,8 @@ class WorkerHandle:
         if self.proc.stdin:
             with contextlib.suppress(OSError):
                 self.proc.stdin.close()
+        if self.reader is not None:
+            self.reader.join(timeout)  # its last lines (the "stopped" summary) are read
 
 
 def _percentile(v, q) -> float:
@@ -230,7 +241,8 @@ class DyadRun:
                 preexec_fn=(lambda n=self.brain_nice: os.nice(n)) if self.brain_nice else None,
             )  # fmt: skip
             w = WorkerHandle(cfg.name, proc, obs, log)
-            threading.Thread(target=w.read, daemon=True, name=f"worker-{cfg.name}").start()
+            w.reader = threading.Thread(target=w.read, daemon=True, name=f"worker-{cfg.name}")
+            w.reader.start()
             self.workers.append(w)
 
     def _wait_ready(self) -> None:
@@ -301,6 +313,8 @@ class DyadRun:
                 ctrl.stop()
                 ctrl.estop.restore_signal_handlers()
             for w in self.workers:
+                w.terminate()  # both at once: they flush their logs and exit in parallel
+            for w in self.workers:
                 w.stop()
             if tap is not None:
                 tap.close()
@@ -366,12 +380,12 @@ class DyadRun:
         for w, cfg in zip(self.workers, self.configs, strict=True):
             lat = np.asarray(w.latencies)
             c = csum["robots"].get(cfg.name, {})
-            span = None
-            if w.steps > 1 and w.last_step:
-                span = w.last_step["step"]
+            # steps taken per second between the first and the last (as `dyad report`)
+            span = w.last_step["step"] - w.first_step if w.steps > 1 else 0
+            hz = self.settings[0].brain_hz
             robots[cfg.name] = {
                 "brain_steps": w.steps,
-                "brain_rate_hz": (w.steps / (span / self.settings[0].brain_hz)) if span else 0,
+                "brain_rate_hz": (w.steps - 1) / (span / hz) if span > 0 else 0,
                 "latency_ms": {
                     "median": 1e3 * _percentile(lat, 50),
                     "p99": 1e3 * _percentile(lat, 99),
@@ -388,6 +402,8 @@ class DyadRun:
             "robots": robots,
             "loop": {k: v for k, v in csum.items() if k != "robots"},
             "observations": tap.summary() if tap is not None else None,
+            # torque-off or closing failures at the end (none: both robots are torque-off)
+            "stop_problems": list(ctrl.stop_problems) if ctrl is not None else [],
             "events": [m for _, m in self.events],
         }
 
@@ -457,4 +473,6 @@ def summary_lines(s: dict) -> list[str]:
         )
     for e in s["events"]:
         lines.append(f"  {e}")
+    for p in s.get("stop_problems", []):
+        lines.append(f"  stop problem: {p}")
     return lines

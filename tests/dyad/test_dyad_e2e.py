@@ -1,0 +1,293 @@
+"""`robotctl dyad` end to end on the simulator, as a subprocess, with two small brains.
+
+The machine is shared and has two cores: step counts get generous lower bounds, and timing
+bounds are the design's (brain period, buffer horizon, watchdog limit) plus a margin for a
+loop scheduled late, never a measured latency.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import signal
+import time
+
+import numpy as np
+import pytest
+from dyad_helpers import (
+    ROBOTS,
+    col,
+    first_time,
+    load,
+    output,
+    run_dyad,
+    sim_configs,
+    start_dyad,
+    torque_on,
+    wait_stepping,
+)
+
+from robotctl.control.observation_tap import observation_of
+from robotctl.control.safety import CtrlState
+from robotctl.robot.config import load_robot_config
+
+DURATION = 8.0  # s of dyad: 80 brain steps per robot at 10 Hz
+BRAIN_HZ = 10.0
+HORIZON_S = 1.0  # the default intention horizon (10 steps)
+PRODUCER_TIMEOUT_S = 2.0  # SafetySettings' default producer watchdog
+LATE_S = 0.5  # a loop (or this test) scheduled late on a loaded machine
+MIN_STEPS = 30  # of 80: a brain that kept stepping, however loaded the machine
+
+
+@pytest.fixture(scope="module")
+def normal_run(dyad_checkpoints, tmp_path_factory):
+    out = tmp_path_factory.mktemp("dyad") / "run"
+    p = run_dyad(dyad_checkpoints, out, "--sim", "--duration", str(DURATION))
+    return p, out
+
+
+def test_dyad_runs_both_brains_on_the_simulator(normal_run):
+    p, out = normal_run
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    assert "dyad: completed" in p.stdout
+    d = load(out)
+    s = d["summary"]
+    assert s["outcome"] == "completed"
+    assert s["stop_problems"] == []
+    for name in ROBOTS:
+        r = s["robots"][name]
+        assert not r["worker_died"] and r["worker_exit"] == 0
+        # stepping near 10 Hz: brain steps follow the clock, so the last one is near the end
+        assert r["brain_steps"] >= MIN_STEPS, r
+        assert r["worker_summary"]["steps"] == r["brain_steps"]
+        assert r["worker_summary"]["rejected_obs"] == 0
+        assert r["worker_summary"]["publish_failed"] == 0
+        # torque off at the end: shut down by the controller, nothing failed on the way
+        assert r["controller"]["state"] == "STOPPED"
+        assert not any("torque-off failed" in e for e in r["controller"]["events"])
+        link = s["observations"]["links"][f"{d[name]['info']['partner']}->{name}"]
+        assert link["undelivered"] == 0 and link["sent"] >= DURATION * BRAIN_HZ - 2
+
+
+def test_brain_and_servo_logs_are_consistent(normal_run):
+    p, out = normal_run
+    d = load(out)
+    s = d["summary"]
+    t0 = d["manifest"]["t0"]
+    for name in ROBOTS:
+        r, b, servo = s["robots"][name], d[name]["brain"], d[name]["servo"]
+        assert not d[name]["brain_meta"].get("recovered") and not servo.meta.get("recovered")
+        steps = col(b, "step")
+        # every brain step reported is logged, once, in order
+        assert len(steps) == r["brain_steps"] and np.all(np.diff(steps) > 0)
+        assert steps[-1] >= DURATION * BRAIN_HZ - 10, steps[-1]
+        consumed = col(b, "consumed")
+        assert int(np.sum(consumed > 1)) == r["merged_steps"]
+        assert consumed.sum() == steps[-1] + 1  # every step entered the window once
+        span = (steps[-1] - steps[0]) / BRAIN_HZ
+        assert r["brain_rate_hz"] == pytest.approx((len(steps) - 1) / span, rel=1e-9)
+        lat = col(b, "latency_s")
+        np.testing.assert_allclose(lat, col(b, "t_published") - col(b, "t_obs"), atol=1e-12)
+        assert (lat > 0).all()
+        assert 1e3 * np.median(lat) == pytest.approx(r["latency_ms"]["median"], rel=1e-9)
+        assert r["controller"]["buffer"]["underruns"] == int(servo["underruns"][-1])
+        # the servo log covers the whole run at the servo rate
+        t = servo["t"]
+        assert t[0] < t0 and t[-1] > t0 + DURATION - 0.5
+        # every command the robot got went through the controller's limits
+        cfg = load_robot_config(name)
+        lo, hi = (np.array([getattr(j, a) for j in cfg.joints]) for a in ("min", "max"))
+        sent = servo["sent"][np.isfinite(servo["sent"]).all(1)]
+        assert len(sent) > 0.5 * len(t)
+        assert (sent >= lo - 1e-3).all() and (sent <= hi + 1e-3).all()
+        # the brain's intention drove the robot: after t0 its targets come from the brain,
+        # no longer the held first posture
+        after = servo["target"][t > t0 + 2.0]
+        assert np.ptp(after, axis=0).max() > 1e-3
+
+
+def test_each_brain_observed_its_partners_measured_joints(normal_run):
+    """The observation logged at each brain step is the partner's measured joints of the
+    servo cycle it was taken in (same time stamp), through the training map."""
+    _, out = normal_run
+    d = load(out)
+    for name in ROBOTS:
+        partner = d[name]["info"]["partner"]
+        ps = d[partner]["servo"]
+        geometry = load_robot_config(partner).geometry
+        b = d[name]["brain"]
+        t_obs, obs = col(b, "t_obs"), col(b, "observation")
+        i = np.searchsorted(ps["t"], t_obs)
+        ok = i < len(ps["t"])
+        assert ok.mean() > 0.9
+        np.testing.assert_array_equal(ps["t"][i[ok]], t_obs[ok])  # the very cycle
+        np.testing.assert_allclose(
+            obs[ok], observation_of(ps["measured"][i[ok]], geometry), rtol=0, atol=1e-12
+        )
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("robotctl.plotting") is None,
+    reason="robotctl/plotting.py (the report's figures) has not landed on this branch",
+)
+def test_dyad_report_writes_the_table_and_figures(normal_run):
+    import subprocess
+    import sys
+
+    from dyad_helpers import env
+
+    _, out = normal_run
+    p = subprocess.run([sys.executable, "-m", "robotctl.cli", "dyad", "report", str(out)],
+                       capture_output=True, text=True, timeout=180, env=env())  # fmt: skip
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    md = (out / "report.md").read_text()
+    s = load(out)["summary"]
+    for name in ROBOTS:
+        row = next(ln for ln in md.splitlines() if ln.startswith(f"| {name} |"))
+        assert row.split("|")[2].strip() == str(s["robots"][name]["brain_steps"])
+    for png in ("joints", "xex", "kl", "latency"):
+        f = out / f"{png}.png"
+        assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 5000
+        assert f"({png}.png)" in md
+
+
+# ---- faults ---------------------------------------------------------------------------------
+
+
+def test_kill9_of_one_worker_holds_then_torques_off_only_its_robot(
+    dyad_checkpoints, sim_realtime, tmp_path
+):
+    sim = sim_realtime
+    ports = sim.write_ports_file(tmp_path / "ports.json")
+    c1, c2 = sim_configs(tmp_path)
+    out = tmp_path / "run"
+    proc = start_dyad(dyad_checkpoints, out, tmp_path, "--robot1", str(c1), "--robot2", str(c2),
+                      "--duration", str(DURATION), ROBOTCTL_SIM_PORTS=str(ports))  # fmt: skip
+    try:
+        manifest = wait_stepping(proc, out, after_t0=2.5)
+        victim = next(r for r in manifest["robots"] if r["name"] == "op2_2")
+        t_kill = time.monotonic()
+        os.kill(victim["worker_pid"], signal.SIGKILL)
+        # after the watchdog's limit (and the buffer horizon), while the run goes on
+        time.sleep(HORIZON_S + PRODUCER_TIMEOUT_S + 1.0)
+        assert proc.poll() is None, output(tmp_path)[-3000:]
+        assert not any(torque_on(sim, "op2_2"))
+        assert all(torque_on(sim, "op2_1")), "the other robot must still be driven"
+        proc.wait(120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    log = output(tmp_path)
+    assert "Traceback" not in log, log[-3000:]
+    assert not any(any(torque_on(sim, r)) for r in ROBOTS)  # both off at the end
+    d = load(out)
+    s = d["summary"]
+    dead, alive = s["robots"]["op2_2"], s["robots"]["op2_1"]
+    assert dead["worker_died"] and dead["worker_exit"] == -signal.SIGKILL
+    assert "worker died" in log
+    assert not alive["worker_died"] and alive["worker_exit"] == 0
+    assert s["stop_problems"] == []
+    # its robot: held within one brain period plus the horizon, torque off on the watchdog
+    servo = d["op2_2"]["servo"]
+    t_off = first_time(servo, CtrlState.TORQUE_OFF, t_kill)
+    assert t_off is not None, "op2_2 never went torque-off"
+    live = servo["t"][(servo["state"] == int(CtrlState.TRACKING)) & (servo["t"] < t_off)]
+    t_hold = first_time(servo, CtrlState.HOLD, live[-1])
+    assert t_hold is not None and t_hold < t_off
+    assert t_hold - t_kill <= 1 / BRAIN_HZ + HORIZON_S + LATE_S, t_hold - t_kill
+    assert t_off - t_hold >= PRODUCER_TIMEOUT_S - 0.05
+    assert t_off - t_kill <= 1 / BRAIN_HZ + HORIZON_S + PRODUCER_TIMEOUT_S + LATE_S
+    assert (servo["state"][servo["t"] >= t_off] == int(CtrlState.TORQUE_OFF)).all()
+    assert any("producer watchdog" in e for e in dead["controller"]["events"])
+    # the other robot carried on to the end, never held for good
+    other = d["op2_1"]["servo"]
+    assert first_time(other, CtrlState.TORQUE_OFF, 0.0) is None
+    assert other["t"][-1] > manifest["t0"] + DURATION - 0.5
+    steps = col(d["op2_1"]["brain"], "step")
+    assert steps[-1] >= DURATION * BRAIN_HZ - 10 and len(steps) >= MIN_STEPS
+    # the dead brain's log is readable, recovered from its parts
+    assert d["op2_2"]["brain_meta"].get("recovered") is True
+    kept = col(d["op2_2"]["brain"], "step")
+    assert len(kept) >= 10 and kept[-1] <= (t_kill - manifest["t0"]) * BRAIN_HZ
+    # its observations went nowhere once it was gone: counted, the loop carried on
+    assert s["observations"]["links"]["op2_1->op2_2"]["undelivered"] > 0
+    assert s["observations"]["links"]["op2_2->op2_1"]["undelivered"] == 0
+
+
+def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, tmp_path):
+    sim = sim_realtime
+    ports = sim.write_ports_file(tmp_path / "ports.json")
+    c1, c2 = sim_configs(tmp_path)
+    out = tmp_path / "run"
+    proc = start_dyad(dyad_checkpoints, out, tmp_path, "--robot1", str(c1), "--robot2", str(c2),
+                      "--duration", "60", ROBOTCTL_SIM_PORTS=str(ports))  # fmt: skip
+    try:
+        wait_stepping(proc, out, after_t0=2.0)
+        assert all(torque_on(sim, "op2_1")) and all(torque_on(sim, "op2_2"))
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        # torque goes off within the cycle the e-stop is seen in, before the workers stop
+        while any(any(torque_on(sim, r)) for r in ROBOTS):
+            assert time.monotonic() - t_term < 1.0 + LATE_S, "torque still on after SIGTERM"
+            time.sleep(0.02)
+        proc.wait(30)  # the workers flush their logs; far from the 60 s asked for
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    log = output(tmp_path)
+    assert proc.returncode == 1, log[-3000:]
+    assert "Traceback" not in log
+    assert not any(any(torque_on(sim, r)) for r in ROBOTS)
+    d = load(out)
+    s = d["summary"]
+    assert s["outcome"] == "e-stop" and s["loop"]["estop"] == "e-stop: SIGTERM"
+    assert s["stop_problems"] == []
+    for name in ROBOTS:
+        r = s["robots"][name]
+        assert "e-stop: SIGTERM -> torque off" in r["controller"]["events"]
+        assert not r["worker_died"] and r["worker_exit"] == 0
+        # both logs complete (not recovered): the workers stopped cleanly
+        assert not d[name]["brain_meta"].get("recovered")
+        assert d[name]["brain"].num_rows == r["brain_steps"] == r["worker_summary"]["steps"]
+        assert d[name]["servo"]["t"][-1] < t_term + 1 / 125 + LATE_S
+
+
+# ---- bad input ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["same robot twice", "missing checkpoint", "corrupt checkpoint", "n_x 6", "n_x 8"],
+)
+def test_bad_input_is_refused_before_anything_starts(
+    dyad_checkpoints, bad_checkpoints, tmp_path, case
+):
+    r1, r2 = dyad_checkpoints
+    extra: list[str] = []
+    if case == "same robot twice":
+        extra, want = ["--robot1", "op2_1", "--robot2", "op2_1"], "both robots are 'op2_1'"
+    else:
+        key = {"missing checkpoint": "missing", "corrupt checkpoint": "corrupt"}.get(case, case)
+        r2 = bad_checkpoints[key]
+        want = {
+            "missing": "no such checkpoint",
+            "corrupt": "not a readable checkpoint",
+            "n_x 6": "trained without X^ex dims",
+            "n_x 8": "a dyad brain needs n_x = 10",
+        }[key]
+    out = tmp_path / "run"
+    p = run_dyad((r1, r2), out, "--sim", "--duration", "5", *extra, timeout=120)
+    assert p.returncode == 2, p.stdout[-2000:] + p.stderr[-2000:]
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("robotctl dyad: error: "), p.stderr
+    assert want in err[0]
+    if case != "same robot twice":
+        assert str(r2) in err[0]
+    # nothing started: no run folder (made first thing in the run), no simulator, no torque
+    assert not out.exists()
+    assert "torque on" not in p.stdout + p.stderr
+    assert not re.search(r"pybullet|simulator", p.stdout + p.stderr, re.I)
