@@ -40,9 +40,10 @@ def run_dyad(ckpts, out: Path, *extra: str, timeout: float = 240.0, **env_extra:
 
 def start_dyad(ckpts, out: Path, logs: Path, *extra: str, **env_extra: str):
     """`robotctl dyad ...` in the background, its output to files (no pipe to fill)."""
-    f_out, f_err = open(logs / "stdout.txt", "w"), open(logs / "stderr.txt", "w")
-    return subprocess.Popen(dyad_argv(ckpts, out, *extra), stdout=f_out, stderr=f_err,
-                            text=True, env=env(**env_extra))  # fmt: skip
+    # the child holds its own copies of the descriptors: ours may close at once
+    with open(logs / "stdout.txt", "w") as f_out, open(logs / "stderr.txt", "w") as f_err:
+        return subprocess.Popen(dyad_argv(ckpts, out, *extra), stdout=f_out, stderr=f_err,
+                                text=True, env=env(**env_extra))  # fmt: skip
 
 
 def output(logs: Path) -> str:
