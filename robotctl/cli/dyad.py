@@ -127,6 +127,7 @@ class WorkerHandle:
     died_at: float | None = None
     events: queue.Queue = field(default_factory=queue.Queue)
     reader: threading.Thread | None = None
+    terminated: bool = False
 
     def read(self) -> None:
         """Reader thread: the worker's JSON lines; EOF = the worker is gone."""
@@ -163,14 +164,16 @@ class WorkerHandle:
             pass  # it died; its reader thread records that
 
     def terminate(self) -> None:
-        """SIGTERM (it flushes its log and exits); stop() waits for it."""
-        if self.proc.poll() is None:
+        """SIGTERM, once (it flushes its log and exits); stop() waits for it. Once: a second
+        one could land after Python's teardown reset the handler, ending it by the signal."""
+        if self.proc.poll() is None and not self.terminated:
             self.proc.terminate()
+            self.terminated = True
 
     def stop(self, timeout: float = 10.0) -> None:
         """SIGTERM, then SIGKILL by PID if it does not end in `timeout` s."""
+        self.terminate()
         if self.proc.poll() is None:
-            self.proc.terminate()
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:

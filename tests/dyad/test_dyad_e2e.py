@@ -63,7 +63,6 @@ def test_dyad_runs_both_brains_on_the_simulator(normal_run):
         assert r["brain_steps"] >= MIN_STEPS, r
         assert r["worker_summary"]["steps"] == r["brain_steps"]
         assert r["worker_summary"]["rejected_obs"] == 0
-        assert r["worker_summary"]["publish_failed"] == 0
         # torque off at the end: shut down by the controller, nothing failed on the way
         assert r["controller"]["state"] == "STOPPED"
         assert not any("torque-off failed" in e for e in r["controller"]["events"])
@@ -91,6 +90,11 @@ def test_brain_and_servo_logs_are_consistent(normal_run):
         lat = col(b, "latency_s")
         np.testing.assert_allclose(lat, col(b, "t_published") - col(b, "t_obs"), atol=1e-12)
         assert (lat > 0).all()
+        # every intention reached the controller while it ran (it stops first at the end,
+        # so a step finishing after that finds no one listening)
+        failed = ~col(b, "published")
+        assert failed.sum() == r["worker_summary"]["publish_failed"]
+        assert (col(b, "t_published")[failed] > servo["t"][-1]).all()
         assert 1e3 * np.median(lat) == pytest.approx(r["latency_ms"]["median"], rel=1e-9)
         assert r["controller"]["buffer"]["underruns"] == int(servo["underruns"][-1])
         # the servo log covers the whole run at the servo rate
@@ -217,6 +221,45 @@ def test_kill9_of_one_worker_holds_then_torques_off_only_its_robot(
     assert s["observations"]["links"]["op2_2->op2_1"]["undelivered"] == 0
 
 
+def test_a_brain_slower_than_real_time_merges_and_the_loop_keeps_its_rate(
+    dyad_checkpoints, tmp_path
+):
+    """30x the iterations: a step takes several brain periods, so each step consumes every
+    observation pending. The servo loop must not wait for it: it keeps cycling at its own
+    rate (a loop coupled to its brain would cycle at the brain's few Hz)."""
+    out = tmp_path / "run"
+    p = run_dyad(dyad_checkpoints, out, "--sim", "--duration", str(DURATION),
+                 "--iterations", "6000")  # fmt: skip
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    d = load(out)
+    s = d["summary"]
+    t0 = d["manifest"]["t0"]
+    for name in ROBOTS:
+        r, b, servo = s["robots"][name], d[name]["brain"], d[name]["servo"]
+        consumed = col(b, "consumed")
+        assert r["merged_steps"] > 0 and r["merged_steps"] == int(np.sum(consumed > 1))
+        assert r["worker_summary"]["merged_steps"] == r["merged_steps"]
+        # merged, not lost: every brain step up to the last consumed entered the window once
+        assert consumed.sum() == col(b, "step")[-1] + 1
+        assert r["brain_rate_hz"] < BRAIN_HZ
+        # underruns: counted by the buffer, the same in the summary, the log and the output
+        und = int(servo["underruns"][-1])
+        assert r["controller"]["buffer"]["underruns"] == und
+        assert f"underruns {und}," in next(ln for ln in p.stdout.splitlines() if f"{name}:" in ln)
+        # the loop kept cycling through the brains' slow steps (after t0, while the robot
+        # was not torqued off: a watchdog may stop a robot whose brain publishes too late)
+        t = servo["t"]
+        run = (t > t0) & (servo["state"] != int(CtrlState.TORQUE_OFF))
+        span = t[run][-1] - t[run][0]
+        assert span > 1.0
+        # 40 % of the nominal 125 Hz: far above a brain's rate here, safe under load
+        assert run.sum() / span > 0.4 * 125, run.sum() / span
+    # deadlines skipped: a minority, where a loop waiting on its brains would skip nearly all
+    loop = s["loop"]
+    assert loop["missed_deadlines"] < 0.6 * (loop["cycles"] + loop["missed_deadlines"]), loop
+
+
 def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, tmp_path):
     sim = sim_realtime
     ports = sim.write_ports_file(tmp_path / "ports.json")
@@ -259,35 +302,57 @@ def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, 
 # ---- bad input ------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "case",
-    ["same robot twice", "missing checkpoint", "corrupt checkpoint", "n_x 6", "n_x 8"],
-)
-def test_bad_input_is_refused_before_anything_starts(
-    dyad_checkpoints, bad_checkpoints, tmp_path, case
-):
+CASES = {
+    "same robot twice": "both robots are 'op2_1'",
+    "missing": "no such checkpoint",
+    "corrupt": "not a readable checkpoint",
+    "n_x 6": "trained without X^ex dims",
+    "n_x 8": "a dyad brain needs n_x = 10",
+}
+
+
+def _bad_args(case, dyad_checkpoints, bad_checkpoints):
     r1, r2 = dyad_checkpoints
-    extra: list[str] = []
     if case == "same robot twice":
-        extra, want = ["--robot1", "op2_1", "--robot2", "op2_1"], "both robots are 'op2_1'"
-    else:
-        key = {"missing checkpoint": "missing", "corrupt checkpoint": "corrupt"}.get(case, case)
-        r2 = bad_checkpoints[key]
-        want = {
-            "missing": "no such checkpoint",
-            "corrupt": "not a readable checkpoint",
-            "n_x 6": "trained without X^ex dims",
-            "n_x 8": "a dyad brain needs n_x = 10",
-        }[key]
-    out = tmp_path / "run"
-    p = run_dyad((r1, r2), out, "--sim", "--duration", "5", *extra, timeout=120)
-    assert p.returncode == 2, p.stdout[-2000:] + p.stderr[-2000:]
-    err = p.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("robotctl dyad: error: "), p.stderr
-    assert want in err[0]
-    if case != "same robot twice":
-        assert str(r2) in err[0]
-    # nothing started: no run folder (made first thing in the run), no simulator, no torque
+        return (r1, r2), ["--robot1", "op2_1", "--robot2", "op2_1"], None
+    return (r1, bad_checkpoints[case]), [], bad_checkpoints[case]
+
+
+def _nothing_started(out, text: str) -> None:
+    # no run folder (made first thing in the run), no simulator, no torque
     assert not out.exists()
-    assert "torque on" not in p.stdout + p.stderr
-    assert not re.search(r"pybullet|simulator", p.stdout + p.stderr, re.I)
+    assert "torque on" not in text
+    assert not re.search(r"pybullet|simulator", text, re.I)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_is_refused_before_anything_starts(
+    dyad_checkpoints, bad_checkpoints, tmp_path, capsys, case
+):
+    """Through the command line's entry point in this process (torch is loaded already)."""
+    from robotctl.cli.main import main
+
+    ckpts, extra, bad = _bad_args(case, dyad_checkpoints, bad_checkpoints)
+    out = tmp_path / "run"
+    argv = ["dyad", "--r1", str(ckpts[0]), "--r2", str(ckpts[1]), "--sim", "--duration", "5",
+            "--out", str(out), *extra]  # fmt: skip
+    assert main(argv) == 2
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("robotctl dyad: error: "), cap.err
+    assert CASES[case] in err[0]
+    if bad is not None:
+        assert str(bad) in err[0]  # names the file
+    _nothing_started(out, cap.out + cap.err)
+
+
+def test_bad_checkpoint_process_exits_2_without_a_traceback(
+    dyad_checkpoints, bad_checkpoints, tmp_path
+):
+    ckpts, _, bad = _bad_args("n_x 6", dyad_checkpoints, bad_checkpoints)
+    out = tmp_path / "run"
+    p = run_dyad(ckpts, out, "--sim", "--duration", "5", timeout=120)
+    assert p.returncode == 2, p.stdout[-2000:] + p.stderr[-2000:]
+    assert p.stderr.strip() == p.stderr.strip().splitlines()[0]  # one line
+    assert p.stderr.startswith(f"robotctl dyad: error: {bad}: network of n_x = 6")
+    _nothing_started(out, p.stdout + p.stderr)
