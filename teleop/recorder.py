@@ -182,7 +182,9 @@ class Recorder:
             raise TeleopError(f"control loop failed: {self.loop_error}") from self.loop_error
         st = self.op2.state
         if st in (CtrlState.TORQUE_OFF, CtrlState.SAFE_HOLD, CtrlState.STOPPED):
-            why = self.op2.events[-1][1] if self.op2.events else st.name
+            # The event that ended control, not whatever was reported after it.
+            ends = [e for e in self.op2.events if e.kind.ends_control]
+            why = ends[-1].text if ends else st.name
             raise TeleopError(f"{self.robot_cfg.name}: {st.name}: {why}")
 
     # ---- the per-cycle hook (loop thread) ----------------------------------------------------

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import sys
 import threading
 import time
@@ -17,10 +16,16 @@ from pathlib import Path
 import numpy as np
 
 from robotctl.buffer.servo_buffer import BufferState
+from robotctl.control.events import EventKind
 from robotctl.control.safety import CtrlState, SafetySettings
 
 EXIT_WATCHDOG = 1
 EXIT_FAULT = 3
+# `run`: how long a servo fault holds the arm (SAFE_HOLD) before torque goes off, s.
+FAULT_HOLD_S = 2.0
+HOLD_AFTER_S = 1.0  # `run`: hold after the trajectory's last point, s
+# The watchdog defaults are the controller's own: one source.
+_SAFETY = SafetySettings()
 
 
 def register(sub):
@@ -29,12 +34,10 @@ def register(sub):
     p = sub.add_parser("run", help="play a joint trajectory file through the servo-rate buffer")
     _common(p)
     p.add_argument("--trajectory", required=True, help=".npz (t, q) or .csv (t,<joints>), rad")
-    p.add_argument(
-        "--hold-after", type=float, default=1.0, help="s to hold after the last point (1.0)"
-    )
-    p.add_argument(
-        "--fault-hold", type=float, default=2.0, help="s in safe hold before torque off (2.0)"
-    )
+    p.add_argument("--hold-after", type=float, default=HOLD_AFTER_S,
+                   help="s to hold after the last point (%(default)s)")  # fmt: skip
+    p.add_argument("--fault-hold", type=float, default=FAULT_HOLD_S,
+                   help="s in safe hold before torque off (%(default)s)")  # fmt: skip
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("hold", help="hold the present pose (torque on) until SIGINT/SIGTERM")
@@ -64,10 +67,10 @@ def _common(p) -> None:
     p.add_argument("--rate", type=float, default=None, help="Hz (default: config rate_hz)")
     p.add_argument("--realtime", action="store_true", help="try SCHED_FIFO for the loop")
     p.add_argument("--no-pid", action="store_true", help="servo position control only")
-    p.add_argument(
-        "--producer-timeout", type=float, default=2.0, help="stale targets -> torque off (s)"
-    )
-    p.add_argument("--bus-timeout", type=float, default=0.2, help="silent servo -> torque off (s)")
+    p.add_argument("--producer-timeout", type=float, default=_SAFETY.producer_timeout_s,
+                   help="stale targets -> torque off (s, %(default)s)")  # fmt: skip
+    p.add_argument("--bus-timeout", type=float, default=_SAFETY.bus_timeout_s,
+                   help="silent servo -> torque off (s, %(default)s)")  # fmt: skip
     p.add_argument(
         "--bus-margin", type=float, default=None, help="status-packet timeout margin (s)"
     )
@@ -144,13 +147,15 @@ def _finish(ctrl, summary, log_dir) -> None:
         print(f"run log: {log_dir}")
 
 
-def _exit_code(ctrl) -> int:
-    if ctrl.estop.triggered and ctrl.estop.reason.startswith("e-stop: SIG"):
-        return 128 + signal.Signals[ctrl.estop.reason.split(": ")[1]].value
-    r = ctrl.robots[0]
-    if any("safe hold" in m for _, m in r.events):
+def exit_code(ctrl) -> int:
+    """The exit code of a finished run/hold (module docstring), from the e-stop and the
+    robots' events: a signal beats a fault, a fault beats a watchdog."""
+    if ctrl.estop.triggered and ctrl.estop.signal is not None:
+        return 128 + ctrl.estop.signal.value
+    kinds = {e.kind for r in ctrl.robots for e in r.events}
+    if EventKind.SAFE_HOLD in kinds:
         return EXIT_FAULT
-    if any("watchdog" in m for _, m in r.events):
+    if any(k.is_watchdog for k in kinds):
         return EXIT_WATCHDOG
     return 0
 
@@ -188,7 +193,7 @@ def cmd_run(args) -> int:
             with _StatusLine(ctrl, args.status or sys.stdout.isatty()):
                 summary = ctrl.run(until=done)
         _finish(ctrl, summary, log_dir)
-        return _exit_code(ctrl)
+        return exit_code(ctrl)
     finally:
         ctrl.estop.restore_signal_handlers()
 
@@ -200,7 +205,7 @@ def cmd_hold(args) -> int:
         with ctrl, _StatusLine(ctrl, args.status or sys.stdout.isatty()):
             summary = ctrl.run(duration=args.duration)
         _finish(ctrl, summary, log_dir)
-        return _exit_code(ctrl)
+        return exit_code(ctrl)
     finally:
         ctrl.estop.restore_signal_handlers()
 
@@ -216,10 +221,11 @@ def cmd_torque(args) -> int:
         bus.open()
         what = torque_off(bus)
         print(f"{cfg.name} on {bus.port}: {what}")
-        if args.power_off and cfg.controller_id is not None and "power cut" not in what:
+        # (A failed torque-off has already tried the power cut: not twice.)
+        if args.power_off and cfg.controller_id is not None and what.ok:
             bus.set_power(False)
             print(f"{cfg.name}: Dynamixel power off (ID {cfg.controller_id}, register 24)")
-        return 0 if what == "torque off" else 1
+        return 0 if what.ok else 1
     finally:
         bus.close()
 
@@ -247,6 +253,8 @@ def cmd_runlog(args) -> int:
     )
     states = {s.name: int(np.sum(log["state"] == s.value)) for s in CtrlState}
     print("cycles per state: " + ", ".join(f"{k} {v}" for k, v in states.items() if v))
+    for e in log.events:
+        print(f"  {e.t - t[0]:8.3f} s  {e.kind.name:<17} {e.text}")
     live = log["buffer_state"] == BufferState.LIVE
     cmd = log["command"]
     for k, j in enumerate(joints):

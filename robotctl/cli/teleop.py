@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+from robotctl.control.safety import SafetySettings
 from teleop.errors import TeleopError
 
 
@@ -39,8 +40,9 @@ def register(sub) -> tuple[type[BaseException], ...]:
     r.add_argument("--bus-margin-ms", type=float,
                    help="status-packet timeout margin of both buses (default: the bus's own; "
                    "raise it on a heavily loaded machine)")  # fmt: skip
-    r.add_argument("--bus-timeout", type=float, default=0.2,
-                   help="watchdog: torque off when a servo is silent this long (s)")  # fmt: skip
+    r.add_argument("--bus-timeout", type=float, default=SafetySettings().bus_timeout_s,
+                   help="watchdog: torque off when a servo is silent this long "
+                   "(s, %(default)s)")  # fmt: skip
     r.set_defaults(func=cmd_record)
 
     v = tsub.add_parser("recover", help="commit (or --discard) an interrupted episode's journal")
@@ -115,7 +117,6 @@ class _EnterKey:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from robotctl.control.safety import SafetySettings
     from robotctl.robot.config import load_robot_config
     from teleop.errors import EpisodeTooShort
     from teleop.recorder import Recorder, RecordSettings

@@ -29,14 +29,16 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from robotctl.buffer.ipc import BufferProducer, default_socket_path
+from robotctl.buffer.servo_buffer import BufferState
+from robotctl.control.events import EventKind
 from robotctl.control.pacer import (
+    SYSTEM_CLOCK,
     LoopStats,
     deadlines_to_skip,
     hold_cpu_awake,
     leave_realtime,
     lock_memory,
     release_cpu,
-    sleep_until,
     try_realtime,
     unlock_memory,
 )
@@ -83,7 +85,12 @@ class Controller:
         settings: ControllerSettings | None = None,
         log_dir: str | Path | None = None,
         bus_factory: Callable | None = None,
+        clock=SYSTEM_CLOCK,
     ):
+        """`bus_factory(config, port)` makes each robot's bus (default: Op2Bus; tests pass
+        robotctl.bus.fake.FakeOp2Bus). `clock` is where the loop reads the time and sleeps
+        (robotctl.control.pacer: SystemClock, or a FakeClock that tests step); trajectory
+        times given to publish() are on that clock."""
         if not robots:
             raise ConfigError("controller: no robots given")
         self.settings = s = settings or ControllerSettings()
@@ -111,6 +118,7 @@ class Controller:
         self._pairs = pairs
         self._ports = ports
         self._bus_factory = bus_factory
+        self.clock = clock
         self.guardian = None  # robotctl.control.guardian.Guardian while started
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.robots: list[RobotLoop] = []
@@ -140,7 +148,9 @@ class Controller:
                         if s.socket_dir
                         else default_socket_path(cfg.name)
                     )
-                r = RobotLoop(cfg, bus, s.safety, s.blend_s, s.underrun_decel, s.use_pid, sock)
+                r = RobotLoop(
+                    cfg, bus, s.safety, s.blend_s, s.underrun_decel, s.use_pid, sock, self.clock
+                )
                 self.robots.append(r)
                 bus.open()
                 bus.configure()
@@ -154,6 +164,11 @@ class Controller:
                         "rate_hz": self.rate_hz,
                         "started_unix": time.time(),
                         "socket": str(sock) if sock else None,
+                        # The u1 columns' codes by name, so the log reads without robotctl.
+                        "enums": {
+                            "state": {k.name: k.value for k in CtrlState},
+                            "buffer_state": {k.name: k.value for k in BufferState},
+                        },
                     }
                     r.open_log(self.log_dir / f"{cfg.name}.parquet", meta, s.log_rows_per_group)
         except BaseException:
@@ -195,7 +210,8 @@ class Controller:
         raise KeyError(f"no robot {name!r} in this controller ({[r.name for r in self.robots]})")
 
     def publish(self, name: str, times, targets) -> None:
-        """In-process producer (any thread): times in time.monotonic() s, targets (N, J) rad."""
+        """In-process producer (any thread): times in the loop clock's seconds
+        (time.monotonic() unless a clock was injected), targets (N, J) rad."""
         self.robot(name).publish(times, targets)
 
     def producer(self, name: str) -> BufferProducer:
@@ -218,6 +234,7 @@ class Controller:
             raise ConfigError("controller: run() needs start() first")
         s = self.settings
         st = self.stats
+        clock = self.clock
         self.scheduling = try_realtime(s.rt_priority) if s.realtime else "SCHED_OTHER"
         qos_fd, locked = None, False
         if s.realtime:
@@ -235,7 +252,7 @@ class Controller:
             sys.setswitchinterval(s.switch_interval_s)
         gc.collect()
         gc.freeze()  # setup objects out of the collector's way: shorter GC pauses in the loop
-        t0 = time.monotonic()
+        t0 = clock.monotonic()
         t_end = t0 + duration if duration is not None else math.inf
         for r in self.robots:
             r.resume(t0)
@@ -245,10 +262,10 @@ class Controller:
         try:
             while True:
                 deadline = t0 + k * self.period
-                sleep_until(deadline, s.spin_s, self.estop.wait)
+                clock.sleep_until(deadline, s.spin_s, self.estop.wait)
                 if self.estop.triggered:
                     break
-                start = time.monotonic()
+                start = clock.monotonic()
                 if start >= t_end or (until is not None and until()):
                     break
                 extra = {
@@ -270,7 +287,7 @@ class Controller:
                         if self.estop.triggered:
                             break
                         r.cycle(start, st, extra)
-                end = time.monotonic()
+                end = clock.monotonic()
                 st.cycles += 1
                 st.cycle.add(end - start)
                 st.late.add(start - deadline)
@@ -284,7 +301,7 @@ class Controller:
                     on_cycle(self)
                     # The hook runs on the loop thread: the loop is only ready for the next
                     # deadline once it returns, so its time counts towards an overrun.
-                    end = time.monotonic()
+                    end = clock.monotonic()
                 k += 1
                 nxt = t0 + k * self.period
                 prev_overran = end > nxt
@@ -297,9 +314,11 @@ class Controller:
         except BaseException as e:
             # A robot's cycle, a hook or until() failed: nothing is commanding the servos
             # any more, so they must not stay powered at their last goal until stop().
-            now = time.monotonic()
+            now = clock.monotonic()
             for r in self.robots:
-                r.go_torque_off(now, f"loop failed ({type(e).__name__}: {e})")
+                r.go_torque_off(
+                    now, EventKind.LOOP_FAILED, f"loop failed ({type(e).__name__}: {e})"
+                )
             raise
         finally:
             if pool is not None:
@@ -311,9 +330,9 @@ class Controller:
             gc.unfreeze()
             sys.setswitchinterval(old_switch)
             if self.estop.triggered:
-                now = time.monotonic()
+                now = clock.monotonic()
                 for r in self.robots:
-                    r.go_torque_off(now, self.estop.reason or "e-stop")
+                    r.go_torque_off(now, EventKind.ESTOP, self.estop.reason or "e-stop")
         return self.summary()
 
     def summary(self) -> dict:
@@ -323,7 +342,7 @@ class Controller:
         out["robots"] = {
             r.name: {
                 "state": r.state.name,
-                "events": [m for _, m in r.events],
+                "events": [e.text for e in r.events],  # for people: r.events has the kinds
                 "buffer": r.buffer.stats(),
                 "servo_misses": r.servo_misses,
                 "read_failures": r.read_failures,

@@ -119,7 +119,7 @@ def _torque_off(cfg, port: str, wait_s: float) -> str:
         except RobotctlError as e:
             return f"could not open the bus ({type(e).__name__}: {e}): nothing done"
     try:
-        return torque_off(bus)
+        return torque_off(bus).text
     finally:
         bus.close()
 

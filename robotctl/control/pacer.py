@@ -1,5 +1,8 @@
 """Loop timing: absolute deadlines on time.monotonic, named timed sections, statistics.
 
+The loop reads time through a clock object (`SystemClock`, or a `FakeClock` that tests step
+by hand): `monotonic()`, `sleep(s)` and `sleep_until(deadline, spin_s, wait)`.
+
 Deadlines are k·period after the loop's start, never "now + period", so lateness does not
 accumulate. A cycle that ends after the next deadline is an overrun; the newest deadline
 that has passed is served late if less than a fraction of a period is gone (the
@@ -32,6 +35,48 @@ def sleep_until(deadline: float, spin_s: float, wait=None) -> None:
             time.sleep(remaining)
     while time.monotonic() < deadline:
         pass
+
+
+class SystemClock:
+    """The loop's clock: CLOCK_MONOTONIC (one clock for every process on the machine), real
+    sleeps. What the controller uses unless a clock is injected."""
+
+    @staticmethod
+    def monotonic() -> float:
+        return time.monotonic()
+
+    @staticmethod
+    def sleep(seconds: float) -> None:
+        time.sleep(seconds)
+
+    @staticmethod
+    def sleep_until(deadline: float, spin_s: float = 0.0, wait=None) -> None:
+        sleep_until(deadline, spin_s, wait)
+
+
+SYSTEM_CLOCK = SystemClock()
+
+
+class FakeClock:
+    """A clock that moves only when slept on: tests step the controller through seconds of
+    loop time in milliseconds, deterministically. Sleeps wake exactly on time, so there is
+    nothing to busy-wait for (`spin_s` is ignored)."""
+
+    def __init__(self, start: float = 1000.0):
+        self.now = float(start)
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self.now += seconds
+
+    def sleep_until(self, deadline: float, spin_s: float = 0.0, wait=None) -> None:
+        # `wait` (the e-stop's) may only be asked, not waited on: real time does not pass.
+        if wait is not None and wait(0.0):
+            return
+        self.now = max(self.now, deadline)
 
 
 def deadlines_to_skip(late_by: float, period: float, late_start_fraction: float) -> int:

@@ -11,12 +11,13 @@ import collections
 import logging
 import math
 import threading
-import time
 
 import numpy as np
 
 from robotctl.buffer.ipc import BufferEndpoint
 from robotctl.buffer.servo_buffer import BufferState, ServoBuffer
+from robotctl.control.events import Event, EventKind, TorqueOffResult
+from robotctl.control.pacer import SYSTEM_CLOCK
 from robotctl.control.pid import JointPid
 from robotctl.control.runlog import RunLogWriter
 from robotctl.control.safety import (
@@ -43,8 +44,12 @@ class RobotLoop:
         decel: float,
         use_pid: bool = True,
         socket_path=None,
+        clock=SYSTEM_CLOCK,
     ):
+        """`clock`: monotonic() for the section timings and the start (see pacer.py); the
+        cycle's own time is handed in by the caller."""
         self.config = config
+        self.clock = clock
         self.name = config.name
         self.bus = bus
         self.safety = safety
@@ -59,7 +64,7 @@ class RobotLoop:
         self.watchdog: Watchdog | None = None
         self.log: RunLogWriter | None = None
         self.state = CtrlState.INIT
-        self.events: list[tuple[float, str]] = []  # (t, message): state changes, faults
+        self.events: list[Event] = []  # state changes, faults, stops
         self._inbox: collections.deque = collections.deque()  # in-process publishes
         self._inbox_lock = threading.Lock()
         self.measured = np.zeros(n)
@@ -84,7 +89,7 @@ class RobotLoop:
 
     # ---- lifecycle --------------------------------------------------------------------------
 
-    def activate(self, now_fn=time.monotonic, attempts: int = 20) -> None:
+    def activate(self, attempts: int = 20) -> None:
         """Bumpless start: read the pose, write it as the goal, then torque on."""
         st = None
         for _ in range(attempts):
@@ -95,7 +100,7 @@ class RobotLoop:
             missing = [j.name for j, ok in zip(self.config.joints, st.ok, strict=True) if not ok]
             raise BusError(f"{self.name}: no complete reading to start from (missing {missing})")
         self._check_start_pose(st.position)
-        now = now_fn()
+        now = self.clock.monotonic()
         self.measured = st.position.copy()
         seed = self.limiter.seed(st.position)
         self.bus.write_goals(seed)  # the goal register holds the pose before torque comes on
@@ -105,7 +110,11 @@ class RobotLoop:
         self.watchdog = Watchdog(self.n, self.safety, now)
         self._t_cmd = now
         self.state = CtrlState.HOLD
-        self.event(now, f"torque on, holding the present pose {np.round(np.degrees(seed), 1)} deg")
+        self.event(
+            now,
+            EventKind.STARTED,
+            f"torque on, holding the present pose {np.round(np.degrees(seed), 1)} deg",
+        )
 
     def _check_start_pose(self, q: np.ndarray) -> None:
         """The goal written before torque-on must be the pose itself: a joint outside its
@@ -141,22 +150,42 @@ class RobotLoop:
 
     def open_log(self, path, meta: dict, rows_per_group: int) -> None:
         self.log = RunLogWriter(path, self.n, meta, rows_per_group=rows_per_group)
+        for e in self.events:  # those of the start, before the log existed
+            self.log.event(e.to_dict())
 
-    def event(self, now: float, msg: str) -> None:
-        self.events.append((now, msg))
-        log.warning("%s: %s", self.name, msg)
+    def event(
+        self,
+        now: float,
+        kind: EventKind,
+        text: str,
+        servo_ids=(),
+        shutoff=None,
+    ) -> Event:
+        e = Event(now, self.name, kind, text, tuple(servo_ids), shutoff)
+        self.events.append(e)
+        if self.log is not None:
+            self.log.event(e.to_dict())
+        log.warning("%s: %s", self.name, text)
+        return e
 
     def publish(self, times, targets) -> None:
         """Thread-safe in-process producer: taken up at the start of the next cycle."""
         with self._inbox_lock:
             self._inbox.append((times, targets))
 
-    def go_torque_off(self, now: float, reason: str) -> None:
+    def go_torque_off(
+        self, now: float, kind: EventKind, reason: str, servo_ids=()
+    ) -> TorqueOffResult | None:
+        """Turn torque off for `kind` (one of EventKind's torque-off kinds); None if it was
+        off already."""
+        if not kind.turns_torque_off:
+            raise ValueError(f"go_torque_off: {kind.name} is not a reason to turn torque off")
         if self.state in (CtrlState.TORQUE_OFF, CtrlState.STOPPED):
-            return
+            return None
         what = torque_off(self.bus)
         self.state = CtrlState.TORQUE_OFF
-        self.event(now, f"{reason} -> {what}")
+        self.event(now, kind, f"{reason} -> {what}", servo_ids, what.how)
+        return what
 
     def shutdown(self) -> list[str]:
         """Torque off (if not already), close log and endpoint. Never raises; returns problems."""
@@ -164,7 +193,7 @@ class RobotLoop:
         # INIT: never activated; the bus's own close() still sends a best-effort torque-off.
         if self.state not in (CtrlState.INIT, CtrlState.TORQUE_OFF, CtrlState.STOPPED):
             what = torque_off(self.bus)
-            if what != "torque off":
+            if not what.ok:
                 problems.append(f"{self.name}: {what}")
         self.state = CtrlState.STOPPED
         if self.endpoint is not None:
@@ -181,15 +210,16 @@ class RobotLoop:
     # ---- the cycle --------------------------------------------------------------------------
 
     def cycle(self, now: float, stats, row_extra: dict) -> None:
-        t0 = time.monotonic()
+        mono = self.clock.monotonic
+        t0 = mono()
         st = None
         try:
             st = self.bus.read_state()
         except (BusError, StateError) as e:  # StateError: power was cut after a torque-off
             self.read_failures += 1
             if self.read_failures == 1 or self.read_failures % 100 == 0:
-                self.event(now, f"read failed ({self.read_failures}x): {e}")
-        t1 = time.monotonic()
+                self.event(now, EventKind.READ_FAILED, f"read failed ({self.read_failures}x): {e}")
+        t1 = mono()
 
         ok = st.ok if st is not None else self._none_ok
         self.servo_misses += int(self.n - ok.sum())
@@ -205,13 +235,19 @@ class RobotLoop:
                 # Freeze at the pose of the fault: stop pushing a stalled or hot servo.
                 self.hold_pose = np.clip(self.measured, self.limiter.lo, self.limiter.hi)
                 self.state = CtrlState.SAFE_HOLD
-                self.event(now, "servo fault -> safe hold: " + "; ".join(faults))
+                self.event(
+                    now,
+                    EventKind.SAFE_HOLD,
+                    "servo fault -> safe hold: " + "; ".join(m for _, m in faults),
+                    [i for i, _ in faults],
+                )
         if st is not None:
             self._report_other_bits(now, st.error, ok)
         if self.state in (CtrlState.TRACKING, CtrlState.HOLD, CtrlState.SAFE_HOLD):
-            reason = wd.check(now, self.config)
-            if reason and not (self.state == CtrlState.SAFE_HOLD and "producer" in reason):
-                self.go_torque_off(now, reason)
+            # SAFE_HOLD ignores the buffer, so stale targets do not matter there.
+            trip = wd.check(now, self.config, producer=self.state != CtrlState.SAFE_HOLD)
+            if trip is not None:
+                self.go_torque_off(now, trip.kind, trip.text, trip.servo_ids)
 
         sample = self.buffer.sample(now)
         # Time since the last command, capped: after a pause (between run() calls, a stall)
@@ -226,7 +262,9 @@ class RobotLoop:
                 wd.target_fresh(now)
             new = CtrlState.TRACKING if live else CtrlState.HOLD
             if new != self.state:
-                self.event(now, f"{self.state.name} -> {new.name} (buffer {sample.state.name})")
+                kind = EventKind.TRACKING if live else EventKind.HOLD
+                text = f"{self.state.name} -> {new.name} (buffer {sample.state.name})"
+                self.event(now, kind, text)
                 self.state = new
             if self.use_pid:
                 u = self.pid.update(target, self.measured, dt, ok, self._sat)
@@ -240,17 +278,18 @@ class RobotLoop:
             if not self.started and np.all(np.abs(command - raw) < self.safety.start_reached_tol):
                 self.started = True
             self._t_cmd = now
-        t2 = time.monotonic()
+        t2 = mono()
         if np.isfinite(command).all():
             try:
                 sent = self.bus.write_goals(command)
             except LimitError as e:  # the clamp makes this impossible: a bug, stop safely
-                self.go_torque_off(now, f"refused command: {e}")
+                self.go_torque_off(now, EventKind.REFUSED_COMMAND, f"refused command: {e}")
             except (BusError, StateError) as e:
                 self.write_failures += 1
                 if self.write_failures == 1 or self.write_failures % 100 == 0:
-                    self.event(now, f"write failed ({self.write_failures}x): {e}")
-        t3 = time.monotonic()
+                    text = f"write failed ({self.write_failures}x): {e}"
+                    self.event(now, EventKind.WRITE_FAILED, text)
+        t3 = mono()
         s_read, s_compute, s_write = self._sections
         stats.section(s_read, t1 - t0)
         stats.section(s_compute, t2 - t1)
@@ -295,7 +334,8 @@ class RobotLoop:
         new = np.where(ok, error.astype(int) & ~self.safety.fault_bits & ~self._reported, 0)
         for k in np.flatnonzero(new):
             j = self.config.joints[k]
-            self.event(now, f"servo {j.id} ({j.name}) reports {describe_error(int(new[k]))}")
+            text = f"servo {j.id} ({j.name}) reports {describe_error(int(new[k]))}"
+            self.event(now, EventKind.SERVO_REPORT, text, [j.id])
             self._reported[k] |= int(new[k])
 
     def _take_publishes(self, now: float) -> None:

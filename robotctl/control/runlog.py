@@ -12,6 +12,10 @@ and close() merges the parts, one row group each, into `<log>` and removes them.
 killed with kill -9 leaves the parts: `read_run_log(<log>)` reads them instead, losing at
 most the rows of the last block not yet handed over (`rows_per_group` cycles, 4 s at
 125 Hz by default). The log then carries meta["recovered"] = True.
+
+Events (robotctl.control.events: state changes, faults, stops) travel with the block in
+which they happened, in its part's metadata, and end up in the merged log's meta["events"]
+as dicts with the kind's name ("BUS_WATCHDOG"); `RunLog.events` makes them Events again.
 """
 
 from __future__ import annotations
@@ -30,7 +34,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from robotctl.control.events import Event
+
 META_KEY = b"robotctl.meta"
+EVENTS_KEY = b"robotctl.events"  # in a part: the events of its block
 FORMAT = "robotctl-runlog/1"
 
 
@@ -99,6 +106,7 @@ class RunLogWriter:
         self._free: collections.deque = collections.deque()
         self._block = self._new_block()
         self._n = 0
+        self._events: list[dict] = []  # events of the block being filled
         self.rows = 0
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._error: BaseException | None = None
@@ -119,11 +127,20 @@ class RunLogWriter:
         self._n = i + 1
         self.rows += 1
         if self._n == self.rows_per_group:
-            self._q.put((self._block, self._n))
+            self._q.put((self._block, self._n, self._events))
             self._block = self._free.popleft() if self._free else self._new_block()
             self._n = 0
+            self._events = []
 
-    def _write_part(self, table: pa.Table) -> None:
+    def event(self, event: dict) -> None:
+        """An event (Event.to_dict()) of the loop; written with the block it falls in."""
+        self._events.append(event)
+
+    def _write_part(self, table: pa.Table, events: list[dict] | None = None) -> None:
+        if events:
+            md = dict(table.schema.metadata or {})
+            md[EVENTS_KEY] = json.dumps(events, default=str)
+            table = table.replace_schema_metadata(md)
         final = self.parts / f"{self._n_parts:06d}.parquet"
         tmp = final.with_suffix(".tmp")
         pq.write_table(table, str(tmp), compression="zstd")
@@ -138,7 +155,7 @@ class RunLogWriter:
                 return
             if self._error is not None:
                 continue
-            block, n = item
+            block, n, events = item
             try:
                 arrays = []
                 for (name, _, w), field in zip(self.spec, self.schema, strict=True):
@@ -147,7 +164,7 @@ class RunLogWriter:
                         arrays.append(pa.FixedSizeListArray.from_arrays(col.reshape(-1), w))
                     else:
                         arrays.append(pa.array(col, type=field.type))
-                self._write_part(pa.Table.from_arrays(arrays, schema=self.schema))
+                self._write_part(pa.Table.from_arrays(arrays, schema=self.schema), events)
                 if n == self.rows_per_group:
                     self._free.append(block)  # on disk now: the loop may reuse it
             except BaseException as e:  # noqa: BLE001 - reported by close()
@@ -158,8 +175,8 @@ class RunLogWriter:
         if self._closed:
             return
         self._closed = True
-        if self._n:
-            self._q.put((self._block, self._n))
+        if self._n or self._events:
+            self._q.put((self._block, self._n, self._events))
         self._q.put(None)
         self._thread.join()
         if self._error is not None:
@@ -169,8 +186,12 @@ class RunLogWriter:
             ) from self._error
         try:
             tmp = self.path.with_name(self.path.name + ".tmp")
-            with pq.ParquetWriter(str(tmp), self.schema, compression="zstd") as w:
-                for part in _part_files(self.parts):
+            parts = _part_files(self.parts)
+            meta = json.loads(self.schema.metadata[META_KEY])
+            meta["events"] = [e for part in parts for e in _part_events(pq.read_schema(part))]
+            schema = self.schema.with_metadata({META_KEY: json.dumps(meta, default=str)})
+            with pq.ParquetWriter(str(tmp), schema, compression="zstd") as w:
+                for part in parts:
                     table = pq.read_table(str(part))
                     if table.num_rows:
                         w.write_table(table)  # one row group per block
@@ -187,6 +208,11 @@ def _part_files(d: Path) -> list[Path]:
     return sorted(d.glob("[0-9]*.parquet"))
 
 
+def _part_events(schema: pa.Schema) -> list[dict]:
+    raw = (schema.metadata or {}).get(EVENTS_KEY)
+    return json.loads(raw) if raw else []
+
+
 @dataclass
 class RunLog:
     path: Path
@@ -199,6 +225,11 @@ class RunLog:
     def __getitem__(self, name: str) -> np.ndarray:
         return self.columns[name]
 
+    @property
+    def events(self) -> list[Event]:
+        """The run's events, oldest first (meta["events"] holds them as dicts)."""
+        return [Event.from_dict(d) for d in self.meta.get("events", [])]
+
 
 def read_run_log(path: str | Path) -> RunLog:
     """Load a run log written by RunLogWriter, with its metadata."""
@@ -210,7 +241,9 @@ def read_run_log(path: str | Path) -> RunLog:
             files = _part_files(parts)
             if not files:
                 raise OSError(f"no part files in {parts}")
-            table = pa.concat_tables([pq.read_table(str(f)) for f in files])
+            tables = [pq.read_table(str(f)) for f in files]
+            events = [e for t in tables for e in _part_events(t.schema)]
+            table = pa.concat_tables(tables)
         else:
             table = pq.read_table(str(path))
     except (OSError, pa.ArrowException) as e:
@@ -221,6 +254,7 @@ def read_run_log(path: str | Path) -> RunLog:
     meta = json.loads(raw)
     if recovered:
         meta["recovered"] = True
+        meta["events"] = events
     cols = {}
     for name in table.column_names:
         col = table.column(name).combine_chunks()

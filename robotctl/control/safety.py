@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from robotctl.control.events import EventKind, Shutoff, TorqueOffResult
 from robotctl.errors import ConfigError
 from robotctl.robot.control_table import ErrorBit, describe_error
 
@@ -112,13 +113,24 @@ class CommandLimiter:
         return bool(np.all(np.isfinite(q)) and np.all(q >= self.lo) and np.all(q <= self.hi))
 
 
-def fault_report(config, error: np.ndarray, ok: np.ndarray, fault_bits: int) -> list[str]:
-    """Human messages for servos that answered with fault bits set this cycle."""
+def fault_report(
+    config, error: np.ndarray, ok: np.ndarray, fault_bits: int
+) -> list[tuple[int, str]]:
+    """(servo ID, message for people) of each servo that answered with fault bits set."""
     out = []
     for j, err, good in zip(config.joints, error, ok, strict=True):
         if good and int(err) & fault_bits:
-            out.append(f"servo {j.id} ({j.name}): {describe_error(int(err))}")
+            out.append((j.id, f"servo {j.id} ({j.name}): {describe_error(int(err))}"))
     return out
+
+
+@dataclass(frozen=True)
+class Trip:
+    """A watchdog's reason to turn torque off."""
+
+    kind: EventKind  # PRODUCER_WATCHDOG or BUS_WATCHDOG
+    text: str
+    servo_ids: tuple[int, ...] = ()
 
 
 class Watchdog:
@@ -135,50 +147,63 @@ class Watchdog:
     def target_fresh(self, now: float) -> None:
         self.last_fresh = now
 
-    def check(self, now: float, config) -> str | None:
-        """A reason to turn torque off, or None."""
+    def check(self, now: float, config, producer: bool = True) -> Trip | None:
+        """A reason to turn torque off, or None. `producer` False: the targets' freshness
+        does not matter (SAFE_HOLD ignores the buffer); the bus still does."""
         silent = now - self.last_ok
         worst = int(np.argmax(silent))
         if silent[worst] > self.settings.bus_timeout_s:
             j = config.joints[worst]
-            return (
+            return Trip(
+                EventKind.BUS_WATCHDOG,
                 f"bus watchdog: servo {j.id} ({j.name}) has not answered for "
-                f"{silent[worst] * 1e3:.0f} ms (limit {self.settings.bus_timeout_s * 1e3:.0f} ms)"
+                f"{silent[worst] * 1e3:.0f} ms (limit {self.settings.bus_timeout_s * 1e3:.0f} ms)",
+                (j.id,),
             )
         pt = self.settings.producer_timeout_s
-        if pt is not None and now - self.last_fresh > pt:
-            return (
+        if producer and pt is not None and now - self.last_fresh > pt:
+            return Trip(
+                EventKind.PRODUCER_WATCHDOG,
                 f"producer watchdog: targets stale for {now - self.last_fresh:.2f} s "
-                f"(limit {pt:.2f} s)"
+                f"(limit {pt:.2f} s)",
             )
         return None
 
 
-def torque_off(bus) -> str:
+def torque_off(bus) -> TorqueOffResult:
     """Torque off, and if that fails cut Dynamixel power (ID 200). Never raises."""
     try:
         bus.set_torque(False)
-        return "torque off"
+        return TorqueOffResult(Shutoff.TORQUE_OFF, "torque off")
     except Exception as e:  # noqa: BLE001 - the next resort follows
         first = f"{type(e).__name__}: {e}"
     try:
         bus.set_power(False)
-        return f"torque-off failed ({first}); Dynamixel power cut via the sub-controller"
+        return TorqueOffResult(
+            Shutoff.POWER_CUT,
+            f"torque-off failed ({first}); Dynamixel power cut via the sub-controller",
+        )
     except Exception as e:  # noqa: BLE001
-        return f"torque-off failed ({first}) and power cut failed ({type(e).__name__}: {e})"
+        return TorqueOffResult(
+            Shutoff.FAILED,
+            f"torque-off failed ({first}) and power cut failed ({type(e).__name__}: {e})",
+        )
 
 
 class EStop:
-    """An e-stop latch: set from a signal handler, another thread, or a command."""
+    """An e-stop latch: set from a signal handler, another thread, or a command. The first
+    trigger wins: its `reason` (for people) and, if a signal set it, `signal`."""
 
     def __init__(self):
         self._event = threading.Event()
         self.reason = ""
+        self.signal: signal.Signals | None = None
         self._old: dict[int, object] = {}
 
-    def trigger(self, reason: str) -> None:
+    def trigger(self, reason: str, signum: int | None = None) -> None:
         if not self._event.is_set():
             self.reason = reason
+            self.signal = signal.Signals(signum) if signum is not None else None
         self._event.set()
 
     @property
@@ -199,4 +224,4 @@ class EStop:
         self._old.clear()
 
     def _on_signal(self, signum, frame) -> None:
-        self.trigger(f"e-stop: {signal.Signals(signum).name}")
+        self.trigger(f"e-stop: {signal.Signals(signum).name}", signum)

@@ -277,5 +277,5 @@ def test_start_outside_limits_refused_and_loop_failure_turns_torque_off(make_sim
         r = ctrl.robot(ROBOT)
         assert r.state == CtrlState.TORQUE_OFF
         assert not any(torques(sim).values())  # already off, before stop()/__exit__
-        assert "loop failed (RuntimeError: a failing hook) -> torque off" in r.events[-1][1]
+        assert "loop failed (RuntimeError: a failing hook) -> torque off" in r.events[-1].text
     check_log_safe(tmp_path / "b" / "log" / f"{ROBOT}.parquet", cfg)

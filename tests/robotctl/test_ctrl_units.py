@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from robotctl.control.events import Event, EventKind, Shutoff
 from robotctl.control.pid import JointPid
 from robotctl.control.runlog import RunLogWriter, read_run_log
 from robotctl.control.safety import CommandLimiter, EStop, SafetySettings, Watchdog, torque_off
@@ -90,12 +91,14 @@ def test_watchdog_bus_and_producer(cfg):
     assert w.check(0.1, cfg) is None
     ok[4] = False
     w.servo_seen(ok, 0.2)
-    msg = w.check(0.2, cfg)
-    assert msg and "servo 5 (r_elbow)" in msg
+    trip = w.check(0.2, cfg)
+    assert trip.kind is EventKind.BUS_WATCHDOG and trip.servo_ids == (5,)
+    assert "servo 5 (r_elbow)" in trip.text
     w.servo_seen(np.ones(J, bool), 0.95)
     assert w.check(1.0, cfg) is None
     w.servo_seen(np.ones(J, bool), 1.2)
-    assert "producer watchdog" in w.check(1.2, cfg)
+    assert w.check(1.2, cfg).kind is EventKind.PRODUCER_WATCHDOG
+    assert w.check(1.2, cfg, producer=False) is None  # SAFE_HOLD: the buffer does not matter
     with pytest.raises(Exception, match="bus_timeout_s"):
         SafetySettings(bus_timeout_s=math.nan)
 
@@ -119,27 +122,53 @@ class _TorqueFails:
 
 def test_torque_off_falls_back_to_power_cut():
     b = _TorqueFails()
-    msg = torque_off(b)
-    assert b.calls == [("torque", False), ("power", False)] and "power cut" in msg
-    msg = torque_off(_TorqueFails(power_fails=True))
-    assert "power cut failed" in msg
+    res = torque_off(b)
+    assert b.calls == [("torque", False), ("power", False)]
+    assert res.how is Shutoff.POWER_CUT and not res.ok and "power cut" in res.text
+    res = torque_off(_TorqueFails(power_fails=True))
+    assert res.how is Shutoff.FAILED and "power cut failed (OSError: cm silent)" in res.text
 
 
 def test_estop_latches_first_reason():
+    import signal
+
     e = EStop()
     e.trigger("a")
-    e.trigger("b")
-    assert e.triggered and e.reason == "a"
+    e.trigger("b", signal.SIGTERM)
+    assert e.triggered and e.reason == "a" and e.signal is None
+    e = EStop()
+    e.trigger("e-stop: SIGINT", signal.SIGINT)
+    assert e.signal is signal.SIGINT
+
+
+def test_event_round_trips_through_its_dict():
+    e = Event(1.5, "op2_1", EventKind.BUS_WATCHDOG, "bus watchdog: ...", (5,), Shutoff.POWER_CUT)
+    d = e.to_dict()
+    assert d["kind"] == "BUS_WATCHDOG" and d["shutoff"] == "POWER_CUT"  # names: readable
+    assert Event.from_dict(d) == e
+    assert EventKind.BUS_WATCHDOG.turns_torque_off and EventKind.BUS_WATCHDOG.is_watchdog
+    assert EventKind.SAFE_HOLD.ends_control and not EventKind.SAFE_HOLD.turns_torque_off
+    assert not EventKind.HOLD.ends_control
+    with pytest.raises(ValueError, match="NO_SUCH"):
+        Event.from_dict({**d, "kind": "NO_SUCH"})
 
 
 def test_run_log_round_trip_in_row_groups(tmp_path, cfg):
     meta = {"robot": cfg.to_dict(), "rate_hz": 125.0}
     w = RunLogWriter(tmp_path / "x.parquet", J, meta, rows_per_group=100)
     n = 345
+    events = {
+        0: Event(0.0, "op2_1", EventKind.STARTED, "torque on"),
+        150: Event(1.2, "op2_1", EventKind.SAFE_HOLD, "servo fault -> safe hold", (5,)),
+        344: Event(2.7, "op2_1", EventKind.ESTOP, "e-stop -> torque off", (), Shutoff.TORQUE_OFF),
+    }
     for i in range(n):
         row = {name: (i % 200 if not wd else np.full(wd, i % 200)) for name, _, wd in w.spec}
         row["ok"] = np.arange(J) % 2 == 0
         w.append(**row)
+        if i in events:
+            w.event(events[i].to_dict())
+    w.event(Event(2.8, "op2_1", EventKind.READ_FAILED, "after the last row").to_dict())
     w.close()
     log = read_run_log(tmp_path / "x.parquet")
     assert len(log) == n
@@ -148,6 +177,10 @@ def test_run_log_round_trip_in_row_groups(tmp_path, cfg):
     np.testing.assert_array_equal(log["command"][:, 3], np.arange(n) % 200)
     assert log["ok"].dtype == bool and log["ok"][0].tolist() == [True, False] * 3
     assert log.meta["robot"]["name"] == "op2_1" and log.meta["format"].startswith("robotctl")
+    # Events in order, across blocks and after the last row; stored by kind name.
+    assert log.events == [*events.values(), log.events[-1]]
+    assert log.events[-1].kind is EventKind.READ_FAILED
+    assert [d["kind"] for d in log.meta["events"]][:2] == ["STARTED", "SAFE_HOLD"]
     import pyarrow.parquet as pq
 
     assert pq.ParquetFile(tmp_path / "x.parquet").num_row_groups == 4
@@ -206,6 +239,8 @@ i, seen = 0, -1
 while True:
     row = {name: (i if not wd else np.full(wd, i)) for name, _, wd in w.spec}
     w.append(**row)
+    if i == 10:
+        w.event({"t": 0.1, "robot": "child", "kind": "SAFE_HOLD", "text": "at row 10"})
     i += 1
     if w.rows_durable != seen:
         seen = w.rows_durable
@@ -241,6 +276,7 @@ def test_run_log_survives_kill9_up_to_the_last_block(tmp_path, capsys):
     assert not path.exists()  # never closed: no merged file, only the parts
     log = read_run_log(path)
     assert log.meta["recovered"] and log.meta["robot"]["name"] == "child"
+    assert [e.text for e in log.events] == ["at row 10"]  # with its block, in the parts
     assert len(log) >= durable and len(log) % 50 == 0  # whole blocks only
     np.testing.assert_array_equal(log["cycle"], np.arange(len(log)))
     np.testing.assert_array_equal(log["command"][:, 5], np.arange(len(log)))
