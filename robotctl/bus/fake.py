@@ -79,8 +79,10 @@ class FakeOp2Bus:
         write_s: float = 0.0,
     ):
         """`clock`: an object with monotonic() and sleep() (default: the time module);
-        `pose`: the joints' starting angles (rad, default 0); `read_s`, `write_s`: time a
-        read_state / write_goals takes on the clock (the wire time of the real bus)."""
+        `tau_s`: the servos' time constant, a stand-in for the MX-28's own position loop
+        (not a measured value: tests that need the arm's dynamics use hil_sim); `pose`: the
+        joints' starting angles (rad, default 0); `read_s`, `write_s`: time a read_state /
+        write_goals takes on the clock (the wire time of the real bus)."""
         if not (tau_s > 0 and math.isfinite(tau_s)):
             raise ValueError(f"tau_s must be a finite number > 0, got {tau_s!r}")
         self.config = config

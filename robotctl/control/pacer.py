@@ -63,6 +63,7 @@ class FakeClock:
     nothing to busy-wait for (`spin_s` is ignored)."""
 
     def __init__(self, start: float = 1000.0):
+        # Not 0: a time mistaken for a duration (or the reverse) then shows in a test.
         self.now = float(start)
 
     def monotonic(self) -> float:

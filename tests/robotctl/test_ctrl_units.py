@@ -306,3 +306,16 @@ def test_overrun_serves_a_barely_missed_deadline_late_and_skips_the_rest():
     assert deadlines_to_skip(0.0090, p, 0.5) == 1  # one wholly gone, the next 1 ms late
     assert deadlines_to_skip(0.0150, p, 0.5) == 2
     assert deadlines_to_skip(0.0001, p, 0.0) == 1  # fraction 0: skip whatever has passed
+
+
+def test_cli_watchdog_defaults_are_the_controllers():
+    """One source: the command line's watchdog defaults are SafetySettings' own."""
+    from robotctl.cli.main import build_parser
+
+    parser, _ = build_parser()
+    d = SafetySettings()
+    for argv in (["run", "--robot", "op2_1", "--trajectory", "t.npz"], ["hold", "--robot", "x"]):
+        a = parser.parse_args(argv)
+        assert (a.producer_timeout, a.bus_timeout) == (d.producer_timeout_s, d.bus_timeout_s)
+    a = parser.parse_args(["teleop", "record", "--master", "m", "--robot", "r", "--dataset", "d"])
+    assert a.bus_timeout == d.bus_timeout_s
