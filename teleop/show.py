@@ -1,8 +1,8 @@
-"""`robotctl dataset show`: a text summary and an SVG plot of a dataset's brain view.
+"""`robotctl dataset show`: a text summary and a PNG plot of a dataset's brain view.
 
 The plot has one column per primitive (A, B, C) and two panels per column: the six joint
 angles (degrees, for people) and the four X^ex hand coordinates (cm), against brain step,
-every episode of that label overlaid. SVG is written by hand: no plotting dependency.
+every episode of that label overlaid. Drawn with robotctl.plotting (matplotlib, Agg).
 """
 
 from __future__ import annotations
@@ -15,8 +15,6 @@ from robotctl.robot.config import JOINT_NAMES
 from robotctl.robot.kinematics import XEX_NAMES
 from teleop.brainview import dataset_views
 from teleop.schema import LABELS
-
-_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
 
 
 def summary(ds) -> str:
@@ -56,61 +54,47 @@ def summary(ds) -> str:
     return "\n".join(lines)
 
 
-def _panel(x0, y0, w, h, curves, title, unit) -> list[str]:
-    """One axes box with polylines; curves: list of (values (T,), colour)."""
-    out = [f'<rect x="{x0}" y="{y0}" width="{w}" height="{h}" fill="none" stroke="#888"/>']
-    out.append(f'<text x="{x0 + 4}" y="{y0 - 6}" font-size="12">{title} ({unit})</text>')
-    allv = np.concatenate([c for c, _ in curves]) if curves else np.zeros(1)
-    lo, hi = float(allv.min()), float(allv.max())
-    if hi - lo < 1e-9:
-        lo, hi = lo - 1, hi + 1
-    pad = 0.05 * (hi - lo)
-    lo, hi = lo - pad, hi + pad
-    for v, frac in ((hi, 0.0), (lo, 1.0), ((lo + hi) / 2, 0.5)):
-        out.append(
-            f'<text x="{x0 - 4}" y="{y0 + frac * h + 4:.1f}" font-size="9" '
-            f'text-anchor="end">{v:.1f}</text>'
-        )
-    for vals, colour in curves:
-        t = len(vals)
-        pts = " ".join(
-            f"{x0 + w * i / max(t - 1, 1):.1f},{y0 + h * (hi - v) / (hi - lo):.1f}"
-            for i, v in enumerate(vals)
-        )
-        out.append(
-            f'<polyline points="{pts}" fill="none" stroke="{colour}" '
-            'stroke-width="0.8" opacity="0.7"/>'
-        )
-    return out
+def figure(ds):
+    """The brain-view figure of `ds` (robotctl.plotting's Figure): one column per primitive,
+    joints (deg) above, the partner's hand tips (cm) below, every episode overlaid."""
+    from robotctl.plotting import colour, figure
+
+    views, labels = dataset_views(ds)
+    steps = views.shape[1] if len(views) else 0
+    fig, axes = figure(
+        2, len(LABELS), title=f"{ds.root}: brain view per primitive (10 Hz, {steps} steps)",
+        sharex=True,
+    )  # fmt: skip
+    for col, lab in enumerate(LABELS):
+        sel = [v for v, lb in zip(views, labels, strict=True) if lb == lab]
+        top, bottom = axes[0][col], axes[1][col]
+        for k, v in enumerate(sel):
+            for j, name in enumerate(JOINT_NAMES):
+                top.plot(np.degrees(v[:, j]), color=colour(j), lw=0.9, alpha=0.75,
+                         label=name if k == 0 else None)  # fmt: skip
+            for j, name in enumerate(XEX_NAMES):
+                bottom.plot(100 * v[:, 6 + j], color=colour(j), lw=0.9, alpha=0.75,
+                            label=name if k == 0 else None)  # fmt: skip
+        top.set_title(f"{lab} ({len(sel)} episodes): joints")
+        bottom.set_title(f"{lab}: partner hand tips")
+        top.set_ylabel("deg")
+        bottom.set_ylabel("cm")
+        bottom.set_xlabel("brain step")
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+            if not sel:
+                ax.text(0.5, 0.5, "no episodes", ha="center", va="center",
+                        transform=ax.transAxes, color="0.5")  # fmt: skip
+    for row in axes:  # one legend per row, right of the row, from a panel that has curves
+        with_curves = [ax for ax in row if ax.lines]
+        if with_curves:
+            handles, names = with_curves[0].get_legend_handles_labels()
+            row[-1].legend(handles, names, fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
+    return fig
 
 
 def plot(ds, path: Path) -> Path:
-    """Write the SVG plot of every episode's brain view, grouped by primitive."""
-    views, labels = dataset_views(ds)
-    w, h, mx, my = 300, 180, 60, 40
-    width = mx + 3 * (w + mx)
-    height = my + 2 * (h + my) + 40
-    svg = [
-        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
-        'font-family="sans-serif">',
-        f'<rect width="{width}" height="{height}" fill="white"/>',
-        f'<text x="{mx}" y="20" font-size="14">{ds.root}: brain view per primitive '
-        f"(10 Hz, {views.shape[1] if len(views) else 0} steps)</text>",
-    ]
-    for col, lab in enumerate(LABELS):
-        x0 = mx + col * (w + mx)
-        sel = [v for v, lb in zip(views, labels, strict=True) if lb == lab]
-        joints = [(np.degrees(v[:, j]), _COLOURS[j]) for v in sel for j in range(6)]
-        hands = [(100 * v[:, 6 + j], _COLOURS[j]) for v in sel for j in range(4)]
-        svg += _panel(x0, my + 20, w, h, joints, f"{lab} ({len(sel)}): joints", "deg")
-        svg += _panel(x0, my + h + my + 20, w, h, hands, f"{lab}: partner hand tips", "cm")
-    ly = height - 14
-    for j, name in enumerate(JOINT_NAMES):
-        svg.append(
-            f'<text x="{mx + j * 150}" y="{ly}" font-size="10" fill="{_COLOURS[j]}">'
-            f"{name} / {XEX_NAMES[j] if j < 4 else ''}</text>"
-        )
-    svg.append("</svg>")
-    path = Path(path)
-    path.write_text("\n".join(svg))
-    return path
+    """Write the PNG plot of every episode's brain view, grouped by primitive."""
+    from robotctl.plotting import save_png
+
+    return save_png(figure(ds), path)

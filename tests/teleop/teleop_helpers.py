@@ -31,6 +31,24 @@ def demo_frames(label: str, seed: int, fps: float = 125.0, t0: float = 100.0) ->
     ]
 
 
+def small_dataset(root, per_label: int = 2, labels: str = "ABC"):
+    """A dataset of `per_label` committed scripted demonstrations of each of `labels`."""
+    from teleop.dataset import Dataset
+    from teleop.journal import JournalWriter
+    from teleop.session import commit_journal, journal_header, next_journal
+
+    ds = Dataset.open(root, create=True)
+    for i in range(per_label):
+        for lab in labels:
+            k, path = next_journal(ds)
+            w = JournalWriter(path, journal_header(k, lab, 125, {}, {}))
+            for fr in demo_frames(lab, 10 * i + ord(lab)):
+                w.append(fr)
+            w.close()
+            commit_journal(ds, path)
+    return Dataset.open(root)
+
+
 def child_main(root: str, episodes: int, fps: float) -> None:
     """Record `episodes` synthetic episodes into `root`, printing progress; killed by tests."""
     from teleop.dataset import Dataset

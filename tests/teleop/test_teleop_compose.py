@@ -2,26 +2,10 @@
 
 import numpy as np
 import pytest
-from teleop_helpers import demo_frames
+from teleop_helpers import small_dataset
 
 from brain.data import load_sequences
 from teleop.compose import compose, compose_dataset, parse_pfsm
-from teleop.dataset import Dataset
-from teleop.journal import JournalWriter
-from teleop.session import commit_journal, journal_header, next_journal
-
-
-def small_dataset(root, per_label=2):
-    ds = Dataset.open(root, create=True)
-    for i in range(per_label):
-        for lab in "ABC":
-            k, path = next_journal(ds)
-            w = JournalWriter(path, journal_header(k, lab, 125, {}, {}))
-            for fr in demo_frames(lab, 10 * i + ord(lab)):
-                w.append(fr)
-            w.close()
-            commit_journal(ds, path)
-    return ds
 
 
 def transitions(chains):
