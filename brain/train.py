@@ -8,8 +8,8 @@ Adam state, noise generator and history are all in the checkpoint).
 
 from __future__ import annotations
 
+import math
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -28,6 +28,7 @@ from brain.checkpoint import (
 from brain.data import Normaliser, validate_sequences
 from brain.errors import BrainError, CheckpointError, ModelConfigError
 from brain.model import PVRNN, PVRNNConfig, draw_eps, free_energy, init_A
+from robotctl.progress import bar as progress_bar
 
 DEFAULT_LR = 0.001  # pvrnn.md: Adam, lr 0.001
 
@@ -71,29 +72,31 @@ class _SigintFlag:
 
 
 class _Progress:
-    """A plain stderr line, rewritten at most every `every_s` seconds."""
+    """The training bar (robotctl.progress): epochs done of `total`, epochs per second, and
+    the last epoch's F, rec and KL per layer, per sequence. The loss text is formatted at
+    most every `every_s` seconds: an epoch of a small network takes well under a millisecond."""
 
-    def __init__(self, total: int, enabled: bool, every_s: float = 0.5):
-        self.total, self.enabled, self.every_s = total, enabled, every_s
-        self.last = 0.0
-        self.t0 = time.monotonic()
+    def __init__(self, total: int, done: int, enabled: bool | None, every_s: float = 0.25):
+        self.bar = progress_bar(total=total, initial=done, desc="train", unit=" epochs",
+                                enabled=enabled)  # fmt: skip
+        self.every_s, self.last = every_s, -math.inf
 
     def show(self, epoch: int, F: float, rec: float, kl: list[float], force: bool = False):
-        now = time.monotonic()
-        if not self.enabled or (now - self.last < self.every_s and not force):
+        if self.bar.disable:
             return
-        self.last = now
-        kls = " ".join(f"{k:.4g}" for k in kl)
-        rate = epoch / max(now - self.t0, 1e-9)
-        sys.stderr.write(
-            f"\repoch {epoch}/{self.total}  F {F:.4g}  rec {rec:.4g}  kl[{kls}]  "
-            f"({rate:.1f} ep/s, per sequence)  "
-        )
-        sys.stderr.flush()
+        now = time.monotonic()
+        if force or now - self.last >= self.every_s:
+            self.last = now
+            kls = " ".join(f"{k:.4g}" for k in kl)
+            self.bar.set_postfix_str(
+                f"per seq: F {F:.4g}  rec {rec:.4g}  kl [{kls}]", refresh=False
+            )
+        self.bar.update(epoch - self.bar.n)
+        if force:
+            self.bar.refresh()
 
     def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
+        self.bar.close()
 
 
 def _new_state(config, X, seed, dtype, lr, normaliser, recipe):
@@ -153,7 +156,7 @@ def train(
     dtype: torch.dtype = torch.float32,
     normaliser: Normaliser | None = None,
     recipe: dict | None = None,
-    progress: bool = True,
+    progress: bool | None = None,
     backend: str = "torch",
 ) -> TrainResult:
     """Train to `epochs` epochs in total (a resumed run counts the checkpoint's epochs).
@@ -162,6 +165,7 @@ def train(
     unless given) and the normaliser goes into the checkpoint. w, if given, sets the bottom
     layer's meta-prior (upper layers keep their ratio, see with_meta_prior). Checkpoints go to
     `out` every `checkpoint_every` epochs (0: only at the end), at the end and on SIGINT.
+    progress: a bar on stderr; None shows it when stderr is a terminal, True always.
     backend: "torch" (this reference) or "fast" (brain/fast's compiled kernels, float64).
     """
     if backend not in ("torch", "fast"):
@@ -212,7 +216,7 @@ def train(
             "rng": gen.get_state(),
         }
 
-    bar = _Progress(epochs, progress)
+    bar = _Progress(epochs, epoch, progress)
     interrupted = False
     with _SigintFlag() as sigint:
         try:

@@ -32,6 +32,8 @@ UNITS: tuple[tuple[str, int], ...] = (
     ("robotctl.fileio", 1),
     ("robotctl.ports", 1),
     ("robotctl.procs", 1),
+    ("robotctl.progress", 1),
+    ("robotctl.plotting", 1),
     ("robotctl.errors", 0),
     ("robotctl.defaults", 0),
     ("robotctl", 1),  # the package's __init__

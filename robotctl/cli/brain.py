@@ -54,7 +54,7 @@ def _cmd_train(args) -> int:
         lr=args.lr,
         dtype=torch.float64 if args.float64 else torch.float32,
         recipe={"file": str(args.data), **recipe},
-        progress=not args.quiet,
+        progress=False if args.quiet else args.progress,
         backend=args.backend,
     )
     h = res.checkpoint["history"]
@@ -128,7 +128,10 @@ def register(subparsers) -> tuple[type[BaseException], ...]:
     p.add_argument("--backend", default="torch", choices=("torch", "fast"),
                    help="torch: the reference; fast: brain/fast's compiled kernels")  # fmt: skip
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+    shown = p.add_mutually_exclusive_group()
+    shown.add_argument("--quiet", action="store_true", help="no progress bar")
+    shown.add_argument("--progress", action="store_true", default=None,
+                       help="progress bar even when stderr is not a terminal")  # fmt: skip
     p.set_defaults(func=_cmd_train)
 
     g = subparsers.add_parser("generate", help="prior generation from a trained checkpoint")

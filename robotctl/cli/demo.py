@@ -41,13 +41,42 @@ def register(sub) -> tuple[type[BaseException], ...]:
                    help="training backend (default fast: the compiled kernels)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--play-steps", type=int, default=80, help="generated steps to play (10 Hz)")
+    p.add_argument("--progress", action="store_true", default=None,
+                   help="progress bars (stages, recording, training) even when stderr is not "
+                   "a terminal")  # fmt: skip
     p.set_defaults(func=cmd_demo)
     return ()
 
 
-def _stage(n: int, title: str) -> float:
-    print(f"\n== [{n}/6] {title}", flush=True)
-    return time.monotonic()
+STAGES = 6
+
+
+class _Stages:
+    """Stage headers on stdout and a bar of the stages done on stderr (robotctl.progress)."""
+
+    def __init__(self, enabled: bool | None):
+        from robotctl.progress import bar
+
+        self.bar = bar(total=STAGES, desc="demo", unit=" stages", enabled=enabled)
+        self.t = None
+
+    def start(self, n: int, title: str) -> None:
+        self.done()
+        print(f"\n== [{n}/{STAGES}] {title}", flush=True)
+        self.bar.set_description_str(f"demo [{n}/{STAGES}]")
+        self.t = time.monotonic()
+
+    def done(self) -> None:
+        if self.t is not None:
+            print(f"   {time.monotonic() - self.t:.1f} s", flush=True)
+            self.bar.update(1)
+            self.t = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.bar.close()
 
 
 def _run(argv: list[str]) -> None:
@@ -74,6 +103,7 @@ def write_play_trajectory(generated: Path, out: Path, steps: int, joint_names) -
 def cmd_demo(args: argparse.Namespace) -> int:
     from hil_sim import SimConfig, Simulator
     from robotctl.errors import RobotctlError
+    from robotctl.progress import stdout_above_bars
     from robotctl.robot.config import load_robot_config
 
     if args.episodes < 1 or args.epochs < 1 or args.play_steps < 2:
@@ -84,45 +114,43 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if dataset.exists():
         raise RobotctlError(f"{dataset} exists: choose another --out (nothing was changed)")
     seqs, ckpt, gen = out / "seqs_r1.npz", out / "r1.ckpt", out / "generated.npz"
+    shown = ["--progress"] if args.progress else []  # the stages' own bars follow the demo's
     t_all = time.monotonic()
 
-    t = _stage(1, "simulator up; what answers on each bus")
-    with Simulator(SimConfig.default()) as sim:
-        for name, port in sim.ports.items():
-            _run(["scan", "--port", port, "--ids", "1-6,200"])
-            print(f"   ({name} on {port})")
-    print(f"   {time.monotonic() - t:.1f} s")
+    with _Stages(args.progress) as stages, stdout_above_bars(args.progress):
+        stages.start(1, "simulator up; what answers on each bus")
+        with Simulator(SimConfig.default()) as sim:
+            for name, port in sim.ports.items():
+                _run(["scan", "--port", port, "--ids", "1-6,200"])
+                print(f"   ({name} on {port})")
 
-    t = _stage(2, "record demonstrations: scripted operator on the master, OP2 #1 follows")
-    _run(["teleop", "record", "--sim", "--master", "master", "--robot", "op2_1",
-          "--dataset", str(dataset), "--label", "A,B,C", "--episodes", str(args.episodes),
-          "--seed", str(args.seed), "--log-dir", str(out / "record_runlog")])  # fmt: skip
-    print(f"   {time.monotonic() - t:.1f} s")
+        stages.start(2, "record demonstrations: scripted operator on the master, OP2 #1 follows")
+        _run(["teleop", "record", "--sim", "--master", "master", "--robot", "op2_1",
+              "--dataset", str(dataset), "--label", "A,B,C", "--episodes", str(args.episodes),
+              "--seed", str(args.seed), "--log-dir", str(out / "record_runlog"),
+              *shown])  # fmt: skip
 
-    t = _stage(3, "dataset summary and P-FSM training sequences (A20B80C)")
-    _run(["dataset", "show", "--dataset", str(dataset), "--plot", str(out / "demos.svg")])
-    _run(["dataset", "compose", "--dataset", str(dataset), "--pfsm", "A20B80C", "--length",
-          "400", "--samples", "20", "--seed", str(args.seed), "--out", str(seqs)])  # fmt: skip
-    print(f"   {time.monotonic() - t:.1f} s")
+        stages.start(3, "dataset summary and P-FSM training sequences (A20B80C)")
+        _run(["dataset", "show", "--dataset", str(dataset), "--plot", str(out / "demos.png")])
+        _run(["dataset", "compose", "--dataset", str(dataset), "--pfsm", "A20B80C", "--length",
+              "400", "--samples", "20", "--seed", str(args.seed), "--out", str(seqs)])  # fmt: skip
 
-    t = _stage(4, f"train a PV-RNN (w={args.w}, {args.epochs} epochs, {args.backend} backend)")
-    _run(["train", "--data", str(seqs), "--w", str(args.w), "--seed", str(args.seed),
-          "--epochs", str(args.epochs), "--out", str(ckpt), "--backend", args.backend,
-          "--checkpoint-every", str(max(args.epochs // 4, 1))])  # fmt: skip
-    print(f"   {time.monotonic() - t:.1f} s")
+        stages.start(4, f"train a PV-RNN (w={args.w}, {args.epochs} epochs, {args.backend})")
+        _run(["train", "--data", str(seqs), "--w", str(args.w), "--seed", str(args.seed),
+              "--epochs", str(args.epochs), "--out", str(ckpt), "--backend", args.backend,
+              "--checkpoint-every", str(max(args.epochs // 4, 1)), *shown])  # fmt: skip
 
-    t = _stage(5, "prior generation from the trained network")
-    _run(["generate", "--ckpt", str(ckpt), "--sequence", "0", "--runs", "3",
-          "--seed", str(args.seed), "--out", str(gen)])  # fmt: skip
-    print(f"   {time.monotonic() - t:.1f} s")
+        stages.start(5, "prior generation from the trained network")
+        _run(["generate", "--ckpt", str(ckpt), "--sequence", "0", "--runs", "3",
+              "--seed", str(args.seed), "--out", str(gen)])  # fmt: skip
 
-    t = _stage(6, "play the generated intention on OP2 #1 through the controller")
-    robot = load_robot_config("op2_1")
-    traj = write_play_trajectory(gen, out / "play.npz", args.play_steps, robot.joint_names)
-    with Simulator(SimConfig.default()) as sim:
-        _run(["run", "--robot", "op2_1", "--port", sim.ports["op2_1"], "--trajectory",
-              str(traj), "--log", str(out / "play_runlog")])  # fmt: skip
-    print(f"   {time.monotonic() - t:.1f} s")
+        stages.start(6, "play the generated intention on OP2 #1 through the controller")
+        robot = load_robot_config("op2_1")
+        traj = write_play_trajectory(gen, out / "play.npz", args.play_steps, robot.joint_names)
+        with Simulator(SimConfig.default()) as sim:
+            _run(["run", "--robot", "op2_1", "--port", sim.ports["op2_1"], "--trajectory",
+                  str(traj), "--log", str(out / "play_runlog")])  # fmt: skip
+        stages.done()
 
     print(f"\ndemo done in {time.monotonic() - t_all:.0f} s; outputs in {out}/", flush=True)
     return 0

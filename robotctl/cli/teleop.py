@@ -41,6 +41,8 @@ def register(sub) -> tuple[type[BaseException], ...]:
                    "raise it on a heavily loaded machine)")  # fmt: skip
     r.add_argument("--bus-timeout", type=float, default=0.2,
                    help="watchdog: torque off when a servo is silent this long (s)")  # fmt: skip
+    r.add_argument("--progress", action="store_true", default=None,
+                   help="show the recording line even when stderr is not a terminal")  # fmt: skip
     r.set_defaults(func=cmd_record)
 
     v = tsub.add_parser("recover", help="commit (or --discard) an interrupted episode's journal")
@@ -62,9 +64,10 @@ def register(sub) -> tuple[type[BaseException], ...]:
                    choices=("observation.state", "action", "observation.master"),
                    help="which joints are X^pr (default: the OP2's measured joints)")  # fmt: skip
     c.set_defaults(func=cmd_compose)
-    s = dsub.add_parser("show", help="summary of a dataset, optionally an SVG plot")
+    s = dsub.add_parser("show", help="summary of a dataset, optionally a PNG plot")
     s.add_argument("--dataset", required=True)
-    s.add_argument("--plot", help="write an SVG plot of the brain view per primitive")
+    s.add_argument("--plot", metavar="FILE.png",
+                   help="write a PNG plot of the brain view per primitive")  # fmt: skip
     s.set_defaults(func=cmd_show)
     return (TeleopError,)
 
@@ -76,14 +79,37 @@ def _labels(spec: str, sim: bool) -> list[str]:
     return [check_label(x, "--label") for x in labels]
 
 
-def _status(elapsed: float, frames: int) -> None:
-    sys.stderr.write(f"\r  recording {elapsed:6.2f} s  {frames:6d} frames journaled ")
-    sys.stderr.flush()
+class _RecordingStatus:
+    """Recorder.record's status(elapsed, frames): a progress bar per episode on stderr with
+    the frames journaled so far, the time and the frame rate (125/s when the loop keeps up)."""
+
+    def __init__(self, enabled: bool | None):
+        self.enabled = enabled
+        self._bar = None
+        self._elapsed = 0.0
+
+    def __call__(self, elapsed: float, frames: int) -> None:
+        from robotctl import progress
+
+        if self._bar is None or elapsed < self._elapsed:  # a new episode
+            self.close()
+            # time and rate from the recorder's clock: the bar is closed after the commit
+            fmt = "{desc}: {n} frames journaled{postfix}"
+            self._bar = progress.bar(desc="  recording", enabled=self.enabled, bar_format=fmt)
+        self._elapsed = elapsed
+        rate = frames / elapsed if elapsed > 0 else 0.0
+        self._bar.set_postfix_str(f"{elapsed:.1f} s, {rate:.0f} frames/s", refresh=False)
+        self._bar.update(frames - self._bar.n)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
 
 
-def _report(out) -> None:
+def _report(out, status: _RecordingStatus) -> None:
     ep = out.episode
-    sys.stderr.write("\n")
+    status.close()
     print(
         f"episode {ep.index} ({ep.label}): {ep.length} frames, {ep.duration_s:.2f} s, {out.action}"
     )
@@ -136,8 +162,9 @@ def cmd_record(args: argparse.Namespace) -> int:
         bus_margin_s=margin,
         safety=SafetySettings(bus_timeout_s=args.bus_timeout),
     )
+    status = _RecordingStatus(args.progress)
     if args.sim:
-        return _record_sim(args, labels, robot, master, settings)
+        return _record_sim(args, labels, robot, master, settings, status)
     rec = Recorder(
         args.dataset, robot, master, args.robot_port, args.master_port, settings, args.log_dir
     )
@@ -157,11 +184,14 @@ def cmd_record(args: argparse.Namespace) -> int:
                         keys.wait(rec.check)
                         stop = keys.pressed
                     try:
-                        _report(rec.record(label, args.duration or float("inf"), stop, _status))
+                        out = rec.record(label, args.duration or float("inf"), stop, status)
+                        _report(out, status)
                         break
                     except EpisodeTooShort as e:  # the operator stopped too early: again
-                        print(f"\n{e}", file=sys.stderr, flush=True)
+                        status.close()
+                        print(e, file=sys.stderr, flush=True)
     finally:
+        status.close()
         problems = rec.close()
         rec.controller.estop.restore_signal_handlers()
         for p in problems:
@@ -185,21 +215,22 @@ def _pending_hint(root) -> None:
         )
 
 
-def _record_sim(args, labels, robot, master, settings) -> int:
+def _record_sim(args, labels, robot, master, settings, status) -> int:
     from robotctl.cli.simrecord import record_with_scripted_operator
 
     def report(item) -> None:
         if isinstance(item, str):
             print(item, file=sys.stderr if item.startswith("warning") else sys.stdout)
         else:
-            _report(item)
+            _report(item, status)
 
     try:
         record_with_scripted_operator(
             args.dataset, robot, master, labels, args.episodes, args.seed, args.duration,
-            settings, args.log_dir, report=report, status=_status,
+            settings, args.log_dir, report=report, status=status,
         )  # fmt: skip
     finally:
+        status.close()
         _pending_hint(args.dataset)
     return 0
 

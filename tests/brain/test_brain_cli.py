@@ -63,6 +63,24 @@ def test_cli_reports_bad_input_as_one_line_errors(tmp_path, capsys):
     assert "expected d:z:tau" in capsys.readouterr().err
 
 
+def test_training_bar_only_on_a_terminal_unless_asked(tmp_path, capsys):
+    seqs = _synth(tmp_path)
+    base = ["train", "--data", str(seqs), "--w", "0.01", "--out", str(tmp_path / "c.pt")]
+    base += ["--layers", LAYERS, "--epochs", "7"]
+    assert main(base) == 0  # capsys's stderr is not a terminal: no bar
+    assert capsys.readouterr().err == ""
+    assert main([*base, "--epochs", "12", "--resume", str(tmp_path / "c.pt"), "--progress"]) == 0
+    err = capsys.readouterr().err
+    last = err.replace("\r", "\n").strip().splitlines()[-1]  # the bar as it was left
+    assert last.startswith("train: 100%") and " 12/12 " in last, err
+    assert "per seq: F " in last and "kl [" in last, err
+    assert main([*base, "--quiet", "--epochs", "13", "--resume", str(tmp_path / "c.pt")]) == 0
+    assert capsys.readouterr().err == ""
+    with pytest.raises(SystemExit):  # one or the other
+        main([*base, "--quiet", "--progress"])
+    assert "not allowed with argument --quiet" in capsys.readouterr().err
+
+
 def test_sequences_file_checks(tmp_path):
     bad = np.zeros((2, 5, 10))
     bad[1, 4, 3] = np.nan
@@ -94,7 +112,7 @@ def test_sigint_during_training_leaves_a_valid_checkpoint(tmp_path, proc_guard):
     ck = tmp_path / "c.pt"
     cmd = [sys.executable, "-m", "robotctl.cli", "train", "--data", str(seqs), "--w", "0.01"]
     cmd += ["--epochs", "10000000", "--out", str(ck), "--layers", LAYERS]
-    cmd += ["--checkpoint-every", "0", "--threads", "1"]
+    cmd += ["--checkpoint-every", "0", "--threads", "1", "--progress"]  # bar into the pipe
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     p = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env, cwd=REPO)
     proc_guard.append(p)
@@ -104,11 +122,11 @@ def test_sigint_during_training_leaves_a_valid_checkpoint(tmp_path, proc_guard):
     def reader():
         while chunk := p.stderr.read1(4096):
             err.extend(chunk)
-            if b"epoch " in err:
+            if b" epochs/s, per seq: F " in err:  # an epoch done, as the bar shows it
                 seen.set()
 
     threading.Thread(target=reader, daemon=True).start()
-    assert seen.wait(timeout=120), f"no progress line: {err.decode(errors='replace')}"
+    assert seen.wait(timeout=120), f"no progress bar: {err.decode(errors='replace')}"
     time.sleep(0.3)  # a few more epochs
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=120)

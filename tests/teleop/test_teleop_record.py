@@ -1,6 +1,7 @@
 """Recording on the simulator with the scripted operator, and kill -9 of a real recorder."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from hil_sim.operator import ScriptedOperator
+from robotctl.cli.main import main
 from robotctl.cli.simrecord import record_with_scripted_operator
 from robotctl.control.safety import SafetySettings
 from robotctl.robot.config import JOINT_NAMES, load_robot_config
@@ -74,6 +76,32 @@ def test_teleop_record_on_sim(tmp_path):
     assert views.shape == (3, 40, 10) and labels == ["A", "B", "C"]
     X, recipe = compose_dataset(ds, "A20B80C", 400, 4, 0, tmp_path / "s.npz")
     assert X.shape == (4, 400, 10) and recipe["dataset_episodes"] == 3
+
+
+def test_teleop_record_cli_progress_bar(tmp_path, capsys):
+    """`teleop record --sim`: a bar per episode (frames journaled, frame rate) on stderr when
+    asked; none by default when stderr is not a terminal (capsys's is not)."""
+    args = ["teleop", "record", "--sim", "--master", "master", "--robot", "op2_1",
+            "--duration", "2.5", "--bus-margin-ms", "20", "--bus-timeout", "1"]  # fmt: skip
+    assert main([*args, "--label", "A,B", "--dataset", str(tmp_path / "shown"), "--progress"]) == 0
+    out, err = capsys.readouterr()
+    assert [line.split(":")[0] for line in out.splitlines() if line.startswith("episode")] == [
+        "episode 0 (A)",
+        "episode 1 (B)",
+    ]
+    # one bar per episode, each left on its own line ("\r" redraws it in place)
+    bars = [b.split("\r")[-1] for b in err.split("\n") if "recording" in b]
+    assert len(bars) == 2, err
+    eps = Dataset.open(tmp_path / "shown").episodes
+    for bar, ep in zip(bars, eps, strict=True):
+        m = re.fullmatch(r"  recording: (\d+) frames journaled, ([\d.]+) s, (\d+) frames/s", bar)
+        assert m, bar
+        frames, t, rate = int(m[1]), float(m[2]), int(m[3])
+        # the last update comes up to 0.1 s before the end, and the journal writer batches
+        assert 0 <= ep.length - frames <= 40, (bar, ep.length)
+        assert 2.2 < t < 2.6 and abs(rate - frames / t) < 10, bar
+    assert main([*args, "--label", "C", "--dataset", str(tmp_path / "quiet")]) == 0
+    assert "recording" not in capsys.readouterr().err
 
 
 def _children(pid: int) -> list[int]:
