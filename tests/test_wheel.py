@@ -177,7 +177,8 @@ def test_wheel_install_runs_sim_and_scan(tmp_path):
 
         scan = _run([str(robotctl), "scan", "--port", "sim:op2_1"], 60, cwd=elsewhere, env=env)
         lines = scan.stdout.splitlines()
-        head = next(k for k, line in enumerate(lines) if line.split()[:2] == ["ID", "model"])
+        head = next((k for k, ln in enumerate(lines) if ln.split()[:2] == ["ID", "model"]), None)
+        assert head is not None, scan.stdout
         rows = {int(c[0]): c[1] for c in (line.split() for line in lines[head + 1 : -1])}
         assert rows == {**{i: "MX-28" for i in range(1, 7)}, 200: "CM-740"}, scan.stdout
         assert "7 device(s)" in scan.stdout
