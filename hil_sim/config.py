@@ -98,9 +98,9 @@ class SimConfig:
 
     @classmethod
     def default(cls) -> SimConfig:
-        if DEFAULT_SIM_CONFIG.exists():
-            return cls.load(DEFAULT_SIM_CONFIG)
-        return cls(robots=tuple(load_robot_description(d, n) for n, d in DEFAULT_ROBOTS.items()))
+        """The shipped hil_sim/configs/sim.toml (package data: an install without it is
+        broken, and says so, rather than running a different world)."""
+        return cls.load(DEFAULT_SIM_CONFIG)
 
     @classmethod
     def load(cls, path: str | Path) -> SimConfig:
