@@ -28,6 +28,7 @@ from dyad_helpers import (
     wait_stepping,
 )
 
+from robotctl.control.events import EventKind, Shutoff
 from robotctl.control.observation_tap import observation_of
 from robotctl.control.safety import CtrlState
 from robotctl.robot.config import load_robot_config
@@ -38,12 +39,16 @@ HORIZON_S = 1.0  # the default intention horizon (10 steps)
 PRODUCER_TIMEOUT_S = 2.0  # SafetySettings' default producer watchdog
 LATE_S = 0.5  # a loop (or this test) scheduled late on a loaded machine
 MIN_STEPS = 30  # of 80: a brain that kept stepping, however loaded the machine
+# The brains at the niceness of everything else: `robotctl dyad` puts them at 5, below the
+# servo loop, which on a machine of its own costs them nothing; on a shared one they would
+# queue behind every other user's process and publish too late for the watchdog.
+SHARED = ("--brain-nice", "0")
 
 
 @pytest.fixture(scope="module")
 def normal_run(dyad_checkpoints, tmp_path_factory):
     out = tmp_path_factory.mktemp("dyad") / "run"
-    p = run_dyad(dyad_checkpoints, out, "--sim", "--duration", str(DURATION))
+    p = run_dyad(dyad_checkpoints, out, "--sim", "--duration", str(DURATION), *SHARED)
     return p, out
 
 
@@ -65,7 +70,6 @@ def test_dyad_runs_both_brains_on_the_simulator(normal_run):
         assert r["worker_summary"]["rejected_obs"] == 0
         # torque off at the end: shut down by the controller, nothing failed on the way
         assert r["controller"]["state"] == "STOPPED"
-        assert not any("torque-off failed" in e for e in r["controller"]["events"])
         link = s["observations"]["links"][f"{d[name]['info']['partner']}->{name}"]
         assert link["undelivered"] == 0 and link["sent"] >= DURATION * BRAIN_HZ - 2
 
@@ -82,6 +86,8 @@ def test_brain_and_servo_logs_are_consistent(normal_run):
         # every brain step reported is logged, once, in order
         assert len(steps) == r["brain_steps"] and np.all(np.diff(steps) > 0)
         assert steps[-1] >= DURATION * BRAIN_HZ - 10, steps[-1]
+        # nothing stopped the robot before the end (no watchdog, no e-stop)
+        assert not [e for e in servo.events if e.kind.turns_torque_off]
         consumed = col(b, "consumed")
         assert int(np.sum(consumed > 1)) == r["merged_steps"]
         assert consumed.sum() == steps[-1] + 1  # every step entered the window once
@@ -168,7 +174,8 @@ def test_kill9_of_one_worker_holds_then_torques_off_only_its_robot(
     c1, c2 = sim_configs(tmp_path)
     out = tmp_path / "run"
     proc = start_dyad(dyad_checkpoints, out, tmp_path, "--robot1", str(c1), "--robot2", str(c2),
-                      "--duration", str(DURATION), ROBOTCTL_SIM_PORTS=str(ports))  # fmt: skip
+                      "--duration", str(DURATION), *SHARED,
+                      ROBOTCTL_SIM_PORTS=str(ports))  # fmt: skip
     try:
         manifest = wait_stepping(proc, out, after_t0=2.5)
         victim = next(r for r in manifest["robots"] if r["name"] == "op2_2")
@@ -205,7 +212,10 @@ def test_kill9_of_one_worker_holds_then_torques_off_only_its_robot(
     assert t_off - t_hold >= PRODUCER_TIMEOUT_S - 0.05
     assert t_off - t_kill <= 1 / BRAIN_HZ + HORIZON_S + PRODUCER_TIMEOUT_S + LATE_S
     assert (servo["state"][servo["t"] >= t_off] == int(CtrlState.TORQUE_OFF)).all()
-    assert any("producer watchdog" in e for e in dead["controller"]["events"])
+    off = [e for e in servo.events if e.kind.turns_torque_off]
+    assert [(e.kind, e.shutoff) for e in off] == [(EventKind.PRODUCER_WATCHDOG, Shutoff.TORQUE_OFF)]
+    assert t_hold <= off[0].t <= t_off  # logged in the cycle it happened in
+    assert not [e for e in d["op2_1"]["servo"].events if e.kind.turns_torque_off]
     # the other robot carried on to the end, never held for good
     other = d["op2_1"]["servo"]
     assert first_time(other, CtrlState.TORQUE_OFF, 0.0) is None
@@ -266,7 +276,7 @@ def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, 
     c1, c2 = sim_configs(tmp_path)
     out = tmp_path / "run"
     proc = start_dyad(dyad_checkpoints, out, tmp_path, "--robot1", str(c1), "--robot2", str(c2),
-                      "--duration", "60", ROBOTCTL_SIM_PORTS=str(ports))  # fmt: skip
+                      "--duration", "60", *SHARED, ROBOTCTL_SIM_PORTS=str(ports))  # fmt: skip
     try:
         wait_stepping(proc, out, after_t0=2.0)
         assert all(torque_on(sim, "op2_1")) and all(torque_on(sim, "op2_2"))
@@ -291,7 +301,10 @@ def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, 
     assert s["stop_problems"] == []
     for name in ROBOTS:
         r = s["robots"][name]
-        assert "e-stop: SIGTERM -> torque off" in r["controller"]["events"]
+        # the servo log ends with the e-stop's confirmed torque-off
+        last = d[name]["servo"].events[-1]
+        assert (last.kind, last.shutoff) == (EventKind.ESTOP, Shutoff.TORQUE_OFF)
+        assert last.t >= t_term
         assert not r["worker_died"] and r["worker_exit"] == 0
         # both logs complete (not recovered): the workers stopped cleanly
         assert not d[name]["brain_meta"].get("recovered")
