@@ -28,6 +28,7 @@ from dyad_helpers import (
     wait_stepping,
 )
 
+from robotctl.buffer.servo_buffer import BufferState
 from robotctl.control.events import EventKind, Shutoff
 from robotctl.control.observation_tap import observation_of
 from robotctl.control.safety import CtrlState
@@ -112,10 +113,19 @@ def test_brain_and_servo_logs_are_consistent(normal_run):
         sent = servo["sent"][np.isfinite(servo["sent"]).all(1)]
         assert len(sent) > 0.5 * len(t)
         assert (sent >= lo - 1e-3).all() and (sent <= hi + 1e-3).all()
-        # the brain's intention drove the robot: after t0 its targets come from the brain,
-        # no longer the held first posture
-        after = servo["target"][t > t0 + 2.0]
-        assert np.ptp(after, axis=0).max() > 1e-3
+        # the brains' intentions drove the robot: a live target interpolates the knots of
+        # the trajectories in effect (PCHIP and the cross-fade never leave their range):
+        # the intentions' points and the first posture held at t0. Not within a blend of
+        # an underrun, whose extrapolated output may lie beyond them.
+        first = servo["target"][np.searchsorted(t, t0)]
+        knots = np.vstack([np.concatenate(col(b, "intention")), first])
+        live = servo["buffer_state"] == int(BufferState.LIVE)
+        last_not_live = np.maximum.accumulate(np.where(live, -np.inf, t))
+        sel = live & (t > t0) & (t - last_not_live > 0.1 + 0.02)  # BLEND_S, and a cycle
+        assert sel.sum() > 0.5 * (t > t0).sum()
+        target = servo["target"][sel]
+        assert (target >= knots.min(0) - 1e-9).all() and (target <= knots.max(0) + 1e-9).all()
+        assert np.ptp(target, axis=0).max() > np.radians(1)  # and they moved it
 
 
 def test_each_brain_observed_its_partners_measured_joints(normal_run):
