@@ -296,7 +296,10 @@ def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, 
         while any(any(torque_on(sim, r)) for r in ROBOTS):
             assert time.monotonic() - t_term < 1.0 + LATE_S, "torque still on after SIGTERM"
             time.sleep(0.02)
-        proc.wait(30)  # the workers flush their logs; far from the 60 s asked for
+        # then the workers flush their logs and exit (SIGKILL after 10 s), and so does it:
+        # promptly, far from the 60 s it was asked to run
+        proc.wait(30)
+        assert time.monotonic() - t_term < 15.0
     finally:
         if proc.poll() is None:
             proc.kill()
