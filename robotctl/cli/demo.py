@@ -1,18 +1,21 @@
 """`robotctl demo`: the main job, end to end on the simulated servo bus.
 
 Every stage runs through the same CLI entry point a user types, so the demo exercises the real
-paths (wire protocol, controller, recorder, dataset, training, generation) and nothing else:
+paths (wire protocol, controller, recorder, dataset, training, generation, the live dyad) and
+nothing else:
 
 1. scan: start the simulator, list what answers on each robot's bus;
 2. record: the scripted operator moves the master through A, B, C; the recorder drives
    OP2 #1 through the controller and commits each demonstration to a LeRobot v3 dataset;
-3. show + compose: summary and plot; P-FSM training sequences (A20B80C) from the episodes;
-4. train: a PV-RNN on the composed sequences (short run; `robotctl train` for the real one);
-5. generate: prior generation from the trained network;
-6. play: the generated joint trajectory (X^pr at brain rate) on OP2 #1 through the
-   servo-rate buffer, limits, slew and safety.
-
-The live dyad grows here as its issues land.
+3. show + compose: summary and plot; from the same episodes, P-FSM training sequences for
+   R1 (A20B80C) and for R2 (A80B20C);
+4. train R1: a PV-RNN on A20B80C with a small meta-prior (short run; `robotctl train` for
+   the real one);
+5. train R2: a PV-RNN on A80B20C with a large meta-prior;
+6. generate: prior generation from both networks;
+7. dyad: the two OP2s on the simulator, each driven live by its brain (R1 on OP2 #1, R2 on
+   OP2 #2) through its servo-rate buffer, limits, slew and safety, each watching the other;
+8. report: the dyad's summary table and figures.
 """
 
 from __future__ import annotations
@@ -22,26 +25,38 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from robotctl import defaults
+
+# The two brains of the study: R1 on A20B80C, R2 on A80B20C, with these meta-priors of the
+# bottom layer by default (the layers above get 10w, 100w).
+PFSM_R1, PFSM_R2 = "A20B80C", "A80B20C"
+W_R1, W_R2 = 0.005, 3.4
+DYAD_DURATION_S = 20.0
 
 
 def register(sub) -> tuple[type[BaseException], ...]:
     p = sub.add_parser(
         "demo",
-        help="the main job end to end on the simulated bus (record, train, generate, play)",
+        help="the main job end to end on the simulated bus (record, train two brains, "
+        "generate, live dyad, report)",
         description=__doc__.split("\n\n")[1],
     )
     p.add_argument("--out", default=None, help="output folder (default runs/demo-<time>)")
     p.add_argument("--episodes", type=int, default=2, help="demonstrations per primitive")
-    p.add_argument("--epochs", type=int, default=300, help="training epochs (default 300)")
-    p.add_argument("--w", type=float, default=0.005, help="meta-prior w (default 0.005)")
+    p.add_argument("--epochs", type=int, default=300,
+                   help="training epochs of each network (default 300)")  # fmt: skip
+    p.add_argument("--w1", type=float, default=W_R1,
+                   help=f"R1's meta-prior w (default {W_R1})")  # fmt: skip
+    p.add_argument("--w2", type=float, default=W_R2,
+                   help=f"R2's meta-prior w (default {W_R2})")  # fmt: skip
     p.add_argument("--backend", default="fast", choices=("fast", "torch"),
                    help="training backend (default fast: the compiled kernels)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--play-steps", type=int, default=80,
-                   help=f"generated steps to play ({defaults.BRAIN_HZ:g} Hz)")  # fmt: skip
+    p.add_argument("--dyad-duration", type=float, default=DYAD_DURATION_S,
+                   help=f"s of live dyad (default {DYAD_DURATION_S:g})")  # fmt: skip
+    p.add_argument("--dyad-iterations", type=int, default=defaults.ITERATIONS,
+                   help="inference iterations per brain step in the dyad (default "
+                   f"{defaults.ITERATIONS}, the study's)")  # fmt: skip
     p.add_argument("--progress", action="store_true", default=None,
                    help="progress bars (stages, recording, training) even when stderr is not "
                    "a terminal")  # fmt: skip
@@ -49,7 +64,7 @@ def register(sub) -> tuple[type[BaseException], ...]:
     return ()
 
 
-STAGES = 6
+STAGES = 8
 
 
 class _Stages:
@@ -90,31 +105,26 @@ def _run(argv: list[str]) -> None:
         raise RobotctlError(f"demo stopped: `robotctl {' '.join(argv)}` exited with {rc}")
 
 
-def write_play_trajectory(generated: Path, out: Path, steps: int, joint_names) -> Path:
-    """The first generated run's joint angles (X^pr, rad) as a `robotctl run` trajectory."""
-    from brain.generate import load_generated
-
-    X, _ = load_generated(generated)
-    q = X[0, :steps, : len(joint_names)].astype(np.float64)
-    t = np.arange(len(q)) * defaults.BRAIN_DT_S
-    np.savez(out, t=t, q=q, joint_names=np.array(joint_names))
-    return out
-
-
 def cmd_demo(args: argparse.Namespace) -> int:
     from hil_sim import SimConfig, Simulator
     from robotctl.errors import RobotctlError
     from robotctl.progress import stdout_above_bars
-    from robotctl.robot.config import load_robot_config
 
-    if args.episodes < 1 or args.epochs < 1 or args.play_steps < 2:
-        raise RobotctlError("--episodes and --epochs must be >= 1, --play-steps >= 2")
+    if args.episodes < 1 or args.epochs < 1 or args.dyad_iterations < 1:
+        raise RobotctlError("--episodes, --epochs and --dyad-iterations must be >= 1")
+    if not args.dyad_duration > 0:
+        raise RobotctlError(f"--dyad-duration must be > 0 s, got {args.dyad_duration}")
     out = Path(args.out or time.strftime("runs/demo-%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
-    dataset = out / "demos"
-    if dataset.exists():
-        raise RobotctlError(f"{dataset} exists: choose another --out (nothing was changed)")
-    seqs, ckpt, gen = out / "seqs_r1.npz", out / "r1.ckpt", out / "generated.npz"
+    dataset, dyad = out / "demos", out / "dyad"
+    for p in (dataset, dyad):
+        if p.exists():
+            raise RobotctlError(f"{p} exists: choose another --out (nothing was changed)")
+    brains = [
+        # (name, P-FSM, meta-prior, sequences, checkpoint, generated)
+        ("R1", PFSM_R1, args.w1, out / "seqs_r1.npz", out / "r1.ckpt", out / "generated_r1.npz"),
+        ("R2", PFSM_R2, args.w2, out / "seqs_r2.npz", out / "r2.ckpt", out / "generated_r2.npz"),
+    ]
     shown = ["--progress"] if args.progress else []  # the stages' own bars follow the demo's
     t_all = time.monotonic()
 
@@ -131,26 +141,35 @@ def cmd_demo(args: argparse.Namespace) -> int:
               "--seed", str(args.seed), "--log-dir", str(out / "record_runlog"),
               *shown])  # fmt: skip
 
-        stages.start(3, f"dataset summary and P-FSM training sequences ({defaults.PFSM})")
+        stages.start(3, f"dataset summary; P-FSM training sequences {PFSM_R1} (R1), "
+                        f"{PFSM_R2} (R2)")  # fmt: skip
         _run(["dataset", "show", "--dataset", str(dataset), "--plot", str(out / "demos.png")])
-        _run(["dataset", "compose", "--dataset", str(dataset), "--pfsm", defaults.PFSM,
-              "--seed", str(args.seed), "--out", str(seqs)])  # fmt: skip
+        for _, pfsm, _, seqs, _, _ in brains:
+            _run(["dataset", "compose", "--dataset", str(dataset), "--pfsm", pfsm,
+                  "--seed", str(args.seed), "--out", str(seqs)])  # fmt: skip
 
-        stages.start(4, f"train a PV-RNN (w={args.w}, {args.epochs} epochs, {args.backend})")
-        _run(["train", "--data", str(seqs), "--w", str(args.w), "--seed", str(args.seed),
-              "--epochs", str(args.epochs), "--out", str(ckpt), "--backend", args.backend,
-              "--checkpoint-every", str(max(args.epochs // 4, 1)), *shown])  # fmt: skip
+        for n, (name, pfsm, w, seqs, ckpt, _) in enumerate(brains, start=4):
+            stages.start(n, f"train {name} on {pfsm} (w={w:g}, {args.epochs} epochs, "
+                            f"{args.backend})")  # fmt: skip
+            _run(["train", "--data", str(seqs), "--w", str(w), "--seed", str(args.seed),
+                  "--epochs", str(args.epochs), "--out", str(ckpt), "--backend", args.backend,
+                  "--checkpoint-every", str(max(args.epochs // 4, 1)), *shown])  # fmt: skip
 
-        stages.start(5, "prior generation from the trained network")
-        _run(["generate", "--ckpt", str(ckpt), "--sequence", "0", "--runs", "3",
-              "--seed", str(args.seed), "--out", str(gen)])  # fmt: skip
+        stages.start(6, "prior generation from both networks")
+        for _, _, _, _, ckpt, gen in brains:
+            _run(["generate", "--ckpt", str(ckpt), "--sequence", "0", "--runs", "3",
+                  "--seed", str(args.seed), "--out", str(gen)])  # fmt: skip
 
-        stages.start(6, "play the generated intention on OP2 #1 through the controller")
-        robot = load_robot_config("op2_1")
-        traj = write_play_trajectory(gen, out / "play.npz", args.play_steps, robot.joint_names)
-        with Simulator(SimConfig.default()) as sim:
-            _run(["run", "--robot", "op2_1", "--port", sim.ports["op2_1"], "--trajectory",
-                  str(traj), "--log", str(out / "play_runlog")])  # fmt: skip
+        stages.start(7, f"live dyad on the simulator for {args.dyad_duration:g} s: R1 drives "
+                        "OP2 #1, R2 drives OP2 #2, each sees the other")  # fmt: skip
+        _run(["dyad", "--sim", "--r1", str(brains[0][4]), "--r2", str(brains[1][4]),
+              "--robot1", "op2_1", "--robot2", "op2_2", "--duration", str(args.dyad_duration),
+              "--iterations", str(args.dyad_iterations), "--seed1", str(args.seed),
+              "--seed2", str(args.seed + 1), "--out", str(dyad),
+              *(["--status"] if args.progress else [])])  # fmt: skip
+
+        stages.start(8, "the dyad's report: summary table and figures")
+        _run(["dyad", "report", str(dyad)])
         stages.done()
 
     print(f"\ndemo done in {time.monotonic() - t_all:.0f} s; outputs in {out}/", flush=True)

@@ -29,7 +29,6 @@ import os
 import queue
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -99,7 +98,13 @@ def cmd_dyad(args) -> int:
         (args.r1, args.r2), (args.robot1, args.robot2), (s1, s2), out, sim=args.sim,
         realtime=args.realtime, brain_nice=args.brain_nice,
     )  # fmt: skip
-    summary = run.run(args.duration, status=args.status or sys.stdout.isatty())
+    from robotctl.progress import stdout_above_bars
+
+    # robotctl.progress's policy: shown when stderr is a terminal, or anyway with --status;
+    # the controller's event lines then scroll above the status line, not through it
+    status = True if args.status else None
+    with stdout_above_bars(status):
+        summary = run.run(args.duration, status=status)
     for line in summary_lines(summary):
         print(line)
     print(f"run folder: {out}")
@@ -245,7 +250,8 @@ class DyadRun:
                     w.events.get(timeout=0.2)
             self._event(f"{w.robot}: brain warm in {w.ready['warm_s']:.1f} s (w {w.ready['w']})")
 
-    def run(self, duration: float, status: bool = False) -> dict:
+    def run(self, duration: float, status: bool | None = False) -> dict:
+        """`status`: the live status line (True, False, or None: when stderr is a terminal)."""
         from robotctl.buffer.observations import ObservationSender
         from robotctl.control.controller import Controller, ControllerSettings
         from robotctl.control.observation_tap import ObservationTap, TapLink
@@ -393,15 +399,21 @@ class DyadRun:
 
 
 class _DyadStatus:
-    """A live status line (stderr, twice a second): per robot brain rate, latency, KL."""
+    """A live status line, twice a second: per robot brain rate, latency, KL. Drawn as a
+    robotctl.progress bar of text, so it follows the bars' policy (`enabled`: None = when
+    stderr is a terminal) and sits under the demo's stage bar instead of through it."""
 
-    def __init__(self, run: DyadRun, ctrl, enabled: bool):
+    def __init__(self, run: DyadRun, ctrl, enabled: bool | None):
         self.run, self.ctrl, self.enabled = run, ctrl, enabled
         self._stop = threading.Event()
         self._t = None
+        self._bar = None
 
     def __enter__(self):
-        if self.enabled:
+        from robotctl.progress import bar, shown
+
+        if shown(self.enabled):
+            self._bar = bar(desc="dyad", enabled=True, bar_format="{desc}")
             self._t = threading.Thread(target=self._loop, daemon=True, name="dyad-status")
             self._t.start()
         return self
@@ -424,14 +436,13 @@ class _DyadStatus:
                     f"lat {1e3 * (np.median(lat) if lat else math.nan):5.1f} ms "
                     f"KL[{' '.join(f'{v:.3g}' for v in kl)}]"
                 )
-            sys.stderr.write("\r" + " | ".join(parts) + "  ")
-            sys.stderr.flush()
+            self._bar.set_description_str(" | ".join(parts))
 
     def __exit__(self, *exc):
         self._stop.set()
         if self._t is not None:
             self._t.join()
-            sys.stderr.write("\n")
+            self._bar.close()
 
 
 def summary_lines(s: dict) -> list[str]:
