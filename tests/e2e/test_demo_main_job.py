@@ -76,7 +76,10 @@ def test_demo_runs_end_to_end(tmp_path):
         steps = brain.column("step").to_numpy()
         assert brain.num_rows >= 0.5 * DYAD_S * manifest["brain_hz"], brain.num_rows
         assert (np.diff(steps) > 0).all()
-        assert brain.column("published").to_numpy().all()
+        # Every intention was delivered while the controller ran (a step in flight when it
+        # stopped finds its socket gone).
+        running = brain.column("t_published").to_numpy() < log["t"][-1]
+        assert brain.column("published").to_numpy()[running].all()
         partner = servo[r["partner"]]
         pcfg = load_robot_config(r["partner"])
         t_obs = brain.column("t_obs").to_numpy()
