@@ -203,6 +203,7 @@ def test_kill9_of_one_worker_holds_then_torques_off_only_its_robot(
             proc.wait(10)
     log = output(tmp_path)
     assert "Traceback" not in log, log[-3000:]
+    assert proc.returncode == 0, log[-3000:]  # the run reached its end; the summary tells
     assert not any(any(torque_on(sim, r)) for r in ROBOTS)  # both off at the end
     d = load(out)
     s = d["summary"]
