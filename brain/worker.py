@@ -40,8 +40,13 @@ from robotctl.errors import RobotctlError
 
 
 def _say(**msg) -> None:
-    sys.stdout.write(json.dumps(msg) + "\n")
-    sys.stdout.flush()
+    try:
+        sys.stdout.write(json.dumps(msg) + "\n")
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # The parent is gone (killed): no one to tell. Stop cleanly anyway; what is left in
+        # stdout's buffer goes to /dev/null, not into a traceback at exit.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 class _Stop:

@@ -411,7 +411,8 @@ class DyadRun:
             "robots": robots,
             "loop": {k: v for k, v in csum.items() if k != "robots"},
             "observations": tap.summary() if tap is not None else None,
-            # torque-off or closing failures at the end (none: both robots are torque-off)
+            # what failed in the controller's final torque-off and closing (a torque-off
+            # during the run is that robot's event, with how it went)
             "stop_problems": list(ctrl.stop_problems) if ctrl is not None else [],
             "events": [m for _, m in self.events],
         }

@@ -29,18 +29,22 @@ READY_S = 120.0  # import, load and warm (a first run after an edit compiles the
 
 
 class Worker:
-    def __init__(self, ckpt, d: Path, settings: BrainSettings = SETTINGS):
+    def __init__(self, ckpt, d: Path, settings: BrainSettings = SETTINGS, reader: bool = True):
         self.obs, self.log = d / "w.obs", d / "w.brain.parquet"
+        self.stderr = d / "stderr.txt"
         self.buffer = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.buffer.bind(str(d / "w.sock"))
         self.buffer.settimeout(10.0)
-        self.proc = python_module(
-            "brain.worker", "--ckpt", str(ckpt), "--robot", "op2_1", "--obs-socket",
-            str(self.obs), "--buffer-socket", str(d / "w.sock"), "--log", str(self.log),
-            *settings_argv(settings), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        with open(self.stderr, "w") as err:
+            self.proc = python_module(
+                "brain.worker", "--ckpt", str(ckpt), "--robot", "op2_1", "--obs-socket",
+                str(self.obs), "--buffer-socket", str(d / "w.sock"), "--log", str(self.log),
+                *settings_argv(settings), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                stderr=err, text=True,
+            )  # fmt: skip
         self.lines: queue.Queue = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
+        if reader:
+            threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self):
         for line in self.proc.stdout:
@@ -128,5 +132,29 @@ def test_worker_with_a_bad_checkpoint_says_so_and_exits_2(bad_checkpoints, priva
         assert str(bad_checkpoints["n_x 6"]) in ev["message"] and "n_x = 6" in ev["message"]
         assert w.proc.wait(20) == 2
         assert not w.obs.exists() and not w.log.exists()
+    finally:
+        w.close()
+
+
+def test_worker_whose_parent_is_gone_stops_cleanly(dyad_checkpoints, private_dir):
+    """The dyad killed (SIGKILL): the worker's stdin closes and nobody reads its stdout. It
+    stops at its next idle check, closes its log, and exits 0 without a traceback."""
+    w = Worker(dyad_checkpoints[1], private_dir, reader=False)
+    try:
+        assert json.loads(w.proc.stdout.readline())["event"] == "ready"
+        t0 = time.monotonic()
+        w.proc.stdin.write(json.dumps({"t0": t0}) + "\n")
+        w.proc.stdin.flush()
+        tx = ObservationSender(w.obs)
+        assert tx.send(0, time.monotonic(), obs(0))
+        assert json.loads(w.proc.stdout.readline())["event"] == "step"
+        w.proc.stdout.close()  # the parent's ends of both pipes go with it
+        w.proc.stdin.close()
+        assert w.proc.wait(30) == 0
+        assert "Traceback" not in w.stderr.read_text(), w.stderr.read_text()
+        table, meta = read_step_log(w.log)
+        assert table.column("step").to_pylist() == [0] and not meta.get("recovered")
+        assert meta["summary"]["steps"] == 1
+        tx.close()
     finally:
         w.close()
