@@ -269,16 +269,22 @@ def test_a_brain_slower_than_real_time_merges_and_the_loop_keeps_its_rate(
         assert r["controller"]["buffer"]["underruns"] == und
         assert f"underruns {und}," in next(ln for ln in p.stdout.splitlines() if f"{name}:" in ln)
         # the loop kept cycling through the brains' slow steps (after t0, while the robot
-        # was not torqued off: a watchdog may stop a robot whose brain publishes too late)
+        # was not torqued off: a watchdog may stop a robot whose brain publishes too late).
+        # A loop waiting on its brain would cycle about once per brain step (a few Hz).
+        # CPU-bound brains do take time from a SCHED_OTHER loop on a loaded 2-core machine
+        # (measured: 120 Hz before t0, 45 Hz after it, with two other busy processes), so
+        # the bounds are a fifth of the nominal rate and 5 cycles per brain step.
         t = servo["t"]
         run = (t > t0) & (servo["state"] != int(CtrlState.TORQUE_OFF))
         span = t[run][-1] - t[run][0]
         assert span > 1.0
-        # 40 % of the nominal 125 Hz: far above a brain's rate here, safe under load
-        assert run.sum() / span > 0.4 * 125, run.sum() / span
-    # deadlines skipped: a minority, where a loop waiting on its brains would skip nearly all
+        assert run.sum() / span > 0.2 * 125, run.sum() / span
+        taken = col(b, "t_published") < t[run][-1]
+        assert run.sum() > 5 * taken.sum(), (run.sum(), taken.sum())
+    # deadlines skipped: under 80 % of them (a loop waiting on its brains would skip nearly
+    # all; the loaded machine above skipped half)
     loop = s["loop"]
-    assert loop["missed_deadlines"] < 0.6 * (loop["cycles"] + loop["missed_deadlines"]), loop
+    assert loop["missed_deadlines"] < 0.8 * (loop["cycles"] + loop["missed_deadlines"]), loop
 
 
 def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, tmp_path):
