@@ -311,8 +311,11 @@ class DyadRun:
             for w in self.workers:
                 w.send({"t0": t0})
             self._event(f"dyad starts at t0 = {t0:.3f} (time.monotonic)")
+            t_end = t0 + duration
             with _DyadStatus(self, ctrl, status):
-                ctrl.run(duration=(t0 - time.monotonic()) + duration, on_cycle=tap)
+                # an end on the clock: a duration would count from when run() has set itself
+                # up (a gc.collect() and more), seconds late on a loaded machine
+                ctrl.run(until=lambda: time.monotonic() >= t_end, on_cycle=tap)
             if ctrl.estop.triggered:
                 outcome = "e-stop"
         except KeyboardInterrupt:
@@ -349,7 +352,8 @@ class DyadRun:
             # reached at now + dur; held past t0 until the brain's first intention supersedes
             ctrl.publish(name, [now + 0.05, now + dur, t0 + 1.0], np.vstack([q, g, g]))
         self._event(f"moving to the first postures over {dur:.1f} s")
-        ctrl.run(duration=dur + START_MARGIN_S * 0.5)
+        t_move_end = now + dur + START_MARGIN_S * 0.5  # on the clock, as the run's end
+        ctrl.run(until=lambda: time.monotonic() >= t_move_end)
         return t0
 
     def _write_manifest(self, t0: float, ports) -> None:

@@ -40,10 +40,13 @@ HORIZON_S = 1.0  # the default intention horizon (10 steps)
 PRODUCER_TIMEOUT_S = 2.0  # SafetySettings' default producer watchdog
 LATE_S = 0.5  # a loop (or this test) scheduled late on a loaded machine
 MIN_STEPS = 30  # of 80: a brain that kept stepping, however loaded the machine
-# The brains at the niceness of everything else: `robotctl dyad` puts them at 5, below the
-# servo loop, which on a machine of its own costs them nothing; on a shared one they would
-# queue behind every other user's process and publish too late for the watchdog.
-SHARED = ("--brain-nice", "0")
+# On a shared machine: the brains at the niceness of everything else (`robotctl dyad` puts
+# them at 5, below the servo loop, which on a machine of its own costs them nothing; here
+# they would queue behind every other user's process and publish too late for the
+# watchdog), and light steps (50 iterations: a few ms each), so that the dyad's own load
+# leaves the servo loop and the simulator their time. The paper's settings are the
+# benchmark's and the demo's; the slow-brain test below is the heavy case.
+SHARED = ("--brain-nice", "0", "--iterations", "50")
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +74,13 @@ def test_dyad_runs_both_brains_on_the_simulator(normal_run):
         assert r["worker_summary"]["rejected_obs"] == 0
         # torque off at the end: shut down by the controller, nothing failed on the way
         assert r["controller"]["state"] == "STOPPED"
-        link = s["observations"]["links"][f"{d[name]['info']['partner']}->{name}"]
-        assert link["undelivered"] == 0 and link["sent"] >= DURATION * BRAIN_HZ - 2
+        # one observation per brain step to the end (t0 + 8 s: steps 0..79), but for steps a
+        # stalled loop had no cycle in
+        tap = s["observations"]
+        assert DURATION * BRAIN_HZ - 5 <= tap["steps"] <= DURATION * BRAIN_HZ
+        link = tap["links"][f"{d[name]['info']['partner']}->{name}"]
+        assert link["undelivered"] == 0
+        assert link["sent"] == tap["steps"] - tap["skipped_steps"] >= MIN_STEPS
 
 
 def test_brain_and_servo_logs_are_consistent(normal_run):
@@ -104,9 +112,9 @@ def test_brain_and_servo_logs_are_consistent(normal_run):
         assert (col(b, "t_published")[failed] > servo["t"][-1]).all()
         assert 1e3 * np.median(lat) == pytest.approx(r["latency_ms"]["median"], rel=1e-9)
         assert r["controller"]["buffer"]["underruns"] == int(servo["underruns"][-1])
-        # the servo log covers the whole run at the servo rate
+        # the servo log covers the whole run, which ends at t0 + duration on the clock
         t = servo["t"]
-        assert t[0] < t0 and t[-1] > t0 + DURATION - 0.5
+        assert t[0] < t0 and t0 + DURATION - 0.5 < t[-1] < t0 + DURATION
         # every command the robot got went through the controller's limits
         cfg = load_robot_config(name)
         lo, hi = (np.array([getattr(j, a) for j in cfg.joints]) for a in ("min", "max"))
