@@ -175,4 +175,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # Everything is written, closed and said: skip the interpreter's teardown (torch's and
+    # numba's take seconds on a loaded machine, which the dyad would wait for at its end).
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
