@@ -67,6 +67,10 @@ def test_dyad_runs_both_brains_on_the_simulator(normal_run):
     assert s["stop_problems"] == []
     for name in ROBOTS:
         r = s["robots"][name]
+        # nothing stopped the robot before the end (no watchdog, no e-stop); on a machine
+        # too loaded for the simulator to answer in time, the bus watchdog does, and says so
+        trips = [e.text for e in d[name]["servo"].events if e.kind.turns_torque_off]
+        assert not trips, f"{name} was stopped during the run: {trips}"
         assert not r["worker_died"] and r["worker_exit"] == 0
         # stepping near 10 Hz: brain steps follow the clock, so the last one is near the end
         assert r["brain_steps"] >= MIN_STEPS, r
@@ -95,8 +99,6 @@ def test_brain_and_servo_logs_are_consistent(normal_run):
         # every brain step reported is logged, once, in order
         assert len(steps) == r["brain_steps"] and np.all(np.diff(steps) > 0)
         assert steps[-1] >= DURATION * BRAIN_HZ - 10, steps[-1]
-        # nothing stopped the robot before the end (no watchdog, no e-stop)
-        assert not [e for e in servo.events if e.kind.turns_torque_off]
         consumed = col(b, "consumed")
         assert int(np.sum(consumed > 1)) == r["merged_steps"]
         assert consumed.sum() == steps[-1] + 1  # every step entered the window once
