@@ -318,6 +318,9 @@ class DyadRun:
                 ctrl.run(until=lambda: time.monotonic() >= t_end, on_cycle=tap)
             if ctrl.estop.triggered:
                 outcome = "e-stop"
+            elif all(ctrl.robot(c.name).state.name == "TORQUE_OFF" for c in self.configs):
+                # the loop's own end when no robot is left to drive: not the run's end
+                outcome = "torque-off"
         except KeyboardInterrupt:
             outcome = "interrupted"
         finally:

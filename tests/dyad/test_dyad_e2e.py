@@ -297,6 +297,37 @@ def test_a_brain_slower_than_real_time_merges_and_the_loop_keeps_its_rate(
     assert loop["missed_deadlines"] < 0.8 * (loop["cycles"] + loop["missed_deadlines"]), loop
 
 
+def test_both_workers_killed_ends_the_run_early_as_torque_off(dyad_checkpoints, tmp_path):
+    """No robot left to drive: the loop ends, and the run says it did not reach its end."""
+    out = tmp_path / "run"
+    proc = start_dyad(dyad_checkpoints, out, tmp_path, "--sim", "--duration", "60", *SHARED)
+    try:
+        manifest = wait_stepping(proc, out, after_t0=1.0)
+        t_kill = time.monotonic()
+        for r in manifest["robots"]:
+            os.kill(r["worker_pid"], signal.SIGKILL)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    log = output(tmp_path)
+    assert proc.returncode == 1, log[-3000:]
+    assert "Traceback" not in log and "dyad: torque-off" in log
+    d = load(out)
+    assert d["summary"]["outcome"] == "torque-off"
+    for name in ROBOTS:
+        assert d["summary"]["robots"][name]["worker_died"]
+        servo = d[name]["servo"]
+        off = [e for e in servo.events if e.kind.turns_torque_off]
+        assert [(e.kind, e.shutoff) for e in off] == [
+            (EventKind.PRODUCER_WATCHDOG, Shutoff.TORQUE_OFF)
+        ]
+        # the loop ended with the second torque-off, long before t0 + 60 s
+        limit = 1 / BRAIN_HZ + HORIZON_S + PRODUCER_TIMEOUT_S + LATE_S
+        assert servo["t"][-1] - t_kill < limit + 1 / 125
+
+
 def test_sigterm_stops_promptly_with_torque_off(dyad_checkpoints, sim_realtime, tmp_path):
     sim = sim_realtime
     ports = sim.write_ports_file(tmp_path / "ports.json")
