@@ -137,7 +137,8 @@ def serve(a) -> int:
             merged += bs.consumed > 1
             kl = [float(v) for v in bs.result.kl]
             _say(event="step", robot=a.robot, step=bs.step, latency_s=t_pub - t_obs,
-                 consumed=bs.consumed, kl=kl, F=bs.result.F, published=published)  # fmt: skip
+                 consumed=bs.consumed, observed=bs.observed, kl=kl, F=bs.result.F,
+                 published=published)  # fmt: skip
     finally:
         rx.close()
         producer.close()

@@ -28,6 +28,7 @@ import math
 import os
 import queue
 import shutil
+import signal
 import subprocess
 import tempfile
 import threading
@@ -124,7 +125,8 @@ class WorkerHandle:
     error: str | None = None
     steps: int = 0
     latencies: list = field(default_factory=list)
-    consumed_gt1: int = 0
+    merged_steps: int = 0  # steps that took several observations at once (fell behind)
+    gap_steps: int = 0  # steps whose window gained a step with no observation (one lost)
     first_step: int | None = None
     last_step: dict = field(default_factory=dict)
     stopped: dict | None = None
@@ -145,7 +147,8 @@ class WorkerHandle:
             if ev == "step":
                 self.steps += 1
                 self.latencies.append(msg["latency_s"])
-                self.consumed_gt1 += msg["consumed"] > 1
+                self.merged_steps += msg.get("observed", 1) > 1
+                self.gap_steps += msg["consumed"] > msg.get("observed", msg["consumed"])
                 if self.first_step is None:
                     self.first_step = msg["step"]
                 self.last_step = msg
@@ -267,9 +270,7 @@ class DyadRun:
 
     def run(self, duration: float, status: bool | None = False) -> dict:
         """`status`: the live status line (True, False, or None: when stderr is a terminal)."""
-        from robotctl.buffer.observations import ObservationSender
         from robotctl.control.controller import Controller, ControllerSettings
-        from robotctl.control.observation_tap import ObservationTap, TapLink
         from robotctl.control.safety import SafetySettings
 
         self.out.mkdir(parents=True, exist_ok=True)
@@ -277,7 +278,10 @@ class DyadRun:
         sim = None
         ctrl = None
         tap = None
+        seq = None
         outcome = "completed"
+        final_states = {}
+        early = _EarlySignals()  # SIGTERM before the controller's e-stop is armed
         try:
             if self.sim_enabled:
                 from hil_sim import SimConfig, Simulator
@@ -297,27 +301,21 @@ class DyadRun:
             )  # fmt: skip
             ctrl = Controller(list(zip(self.configs, ports, strict=True)), settings, self.out)
             ctrl.estop.install_signal_handlers()
+            early.restore()
             ctrl.start()
-            t0 = self._move_to_first_postures(ctrl)
-            links = [
-                TapLink(a.name, b.name, ObservationSender(w.obs_socket))
-                for a, b, w in (
-                    (self.configs[1], self.configs[0], self.workers[0]),
-                    (self.configs[0], self.configs[1], self.workers[1]),
-                )
-            ]
-            tap = ObservationTap(links, t0, self.settings[0].brain_hz)
-            self._write_manifest(t0, ports)
-            for w in self.workers:
-                w.send({"t0": t0})
-            self._event(f"dyad starts at t0 = {t0:.3f} (time.monotonic)")
+            seq = _Sequencer(self, ctrl, duration, ports)
             with _DyadStatus(self, ctrl, status):
-                ctrl.run(duration=(t0 - time.monotonic()) + duration, on_cycle=tap)
+                ctrl.run(until=seq.done, on_cycle=seq)
+            final_states = {r.name: r.state for r in ctrl.robots}
             if ctrl.estop.triggered:
                 outcome = "e-stop"
         except KeyboardInterrupt:
             outcome = "interrupted"
         finally:
+            early.restore()
+            if seq is not None:
+                tap = seq.tap
+                seq.finish()
             if ctrl is not None:
                 ctrl.stop()
                 ctrl.estop.restore_signal_handlers()
@@ -330,27 +328,13 @@ class DyadRun:
             if sim is not None:
                 sim.stop()
             shutil.rmtree(private, ignore_errors=True)
-        summary = self._summary(ctrl, tap, outcome)
+        if outcome == "completed":
+            off = [n for n, s in final_states.items() if s.name == "TORQUE_OFF"]
+            if off:
+                outcome = f"robot torque-off before the end: {', '.join(off)}"
+        summary = self._summary(ctrl, tap, outcome, final_states)
         atomic_write_text(self.out / "summary.json", json.dumps(summary, indent=2, default=str))
         return summary
-
-    def _move_to_first_postures(self, ctrl) -> float:
-        """Bumpless move to each brain's first intended posture; returns t0 (brain step 0),
-        when both are there. The slew and start-speed clamps of the controller apply."""
-        now = time.monotonic()
-        moves = []
-        for w, cfg in zip(self.workers, self.configs, strict=True):
-            r = ctrl.robot(cfg.name)
-            goal = np.clip(np.asarray(w.ready["first_posture"]), r.limiter.lo, r.limiter.hi)
-            moves.append((cfg.name, r.measured.copy(), goal))
-        dur = max(1.5, max(float(np.max(np.abs(g - q))) / MOVE_SPEED for _, q, g in moves))
-        t0 = now + dur + START_MARGIN_S
-        for name, q, g in moves:
-            # reached at now + dur; held past t0 until the brain's first intention supersedes
-            ctrl.publish(name, [now + 0.05, now + dur, t0 + 1.0], np.vstack([q, g, g]))
-        self._event(f"moving to the first postures over {dur:.1f} s")
-        ctrl.run(duration=dur + START_MARGIN_S * 0.5)
-        return t0
 
     def _write_manifest(self, t0: float, ports) -> None:
         m = {
@@ -383,7 +367,7 @@ class DyadRun:
         }
         atomic_write_text(self.out / "manifest.json", json.dumps(m, indent=2))
 
-    def _summary(self, ctrl, tap, outcome: str) -> dict:
+    def _summary(self, ctrl, tap, outcome: str, final_states: dict) -> dict:
         robots = {}
         csum = ctrl.summary() if ctrl is not None else {"robots": {}}
         for w, cfg in zip(self.workers, self.configs, strict=True):
@@ -400,10 +384,13 @@ class DyadRun:
                     "p99": 1e3 * _percentile(lat, 99),
                     "max": 1e3 * _percentile(lat, 100),
                 },
-                "merged_steps": w.consumed_gt1,
+                "merged_steps": w.merged_steps,
+                "gap_steps": w.gap_steps,
                 "worker_exit": w.exit_code,
                 "worker_died": w.died_at is not None,
                 "worker_summary": w.stopped,
+                # the robot's state when the run ended, before the stop turned torque off
+                "final_state": final_states[cfg.name].name if cfg.name in final_states else None,
                 "controller": c,
             }
         return {
@@ -415,6 +402,83 @@ class DyadRun:
             "stop_problems": list(ctrl.stop_problems) if ctrl is not None else [],
             "events": [m for _, m in self.events],
         }
+
+
+class _EarlySignals:
+    """Until the controller's e-stop handlers are installed, SIGTERM ends the start-up as
+    Ctrl-C does (KeyboardInterrupt), so the cleanup runs: workers stopped, sockets removed."""
+
+    def __init__(self):
+        self._old = signal.signal(signal.SIGTERM, self._raise)
+
+    @staticmethod
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+            self._old = None
+
+
+class _Sequencer:
+    """The controller's on_cycle hook for the whole dyad, in one run(): on the first cycle
+    (the loop is running: its start-up, e.g. locking memory in realtime mode, is behind us)
+    it publishes the bumpless move to each brain's first intended posture and tells the
+    workers t0; from t0 on it is the observation tap. The slew and start-speed clamps of
+    the controller apply to the move as to everything else."""
+
+    def __init__(self, run: DyadRun, ctrl, duration: float, ports):
+        self.run, self.ctrl, self.duration, self.ports = run, ctrl, duration, ports
+        self.t0: float | None = None
+        self.tap = None
+        self._writer: threading.Thread | None = None
+
+    def finish(self) -> None:
+        if self._writer is not None:
+            self._writer.join()
+
+    def done(self) -> bool:
+        return self.t0 is not None and time.monotonic() >= self.t0 + self.duration
+
+    def __call__(self, ctrl) -> None:
+        if self.t0 is None:
+            self._begin(ctrl)
+        else:
+            self.tap(ctrl)
+
+    def _begin(self, ctrl) -> None:
+        from robotctl.buffer.observations import ObservationSender
+        from robotctl.control.observation_tap import ObservationTap, TapLink
+
+        run = self.run
+        now = time.monotonic()
+        moves = []
+        for w, cfg in zip(run.workers, run.configs, strict=True):
+            r = ctrl.robot(cfg.name)
+            goal = np.clip(np.asarray(w.ready["first_posture"]), r.limiter.lo, r.limiter.hi)
+            moves.append((cfg.name, r.measured.copy(), goal))
+        dur = max(1.5, max(float(np.max(np.abs(g - q))) / MOVE_SPEED for _, q, g in moves))
+        t0 = now + dur + START_MARGIN_S
+        for name, q, g in moves:
+            # reached at now + dur; held past t0 until the brain's first intention supersedes
+            ctrl.publish(name, [now + 0.05, now + dur, t0 + 1.0], np.vstack([q, g, g]))
+        links = [
+            TapLink(a.name, b.name, ObservationSender(w.obs_socket))
+            for a, b, w in (
+                (run.configs[1], run.configs[0], run.workers[0]),
+                (run.configs[0], run.configs[1], run.workers[1]),
+            )
+        ]
+        self.tap = ObservationTap(links, t0, run.settings[0].brain_hz)
+        for w in run.workers:
+            w.send({"t0": t0})
+        self.t0 = t0
+        run._event(f"moving to the first postures over {dur:.1f} s")
+        run._event(f"dyad starts at t0 = {t0:.3f} (time.monotonic)")
+        # file I/O off the loop thread
+        self._writer = threading.Thread(target=run._write_manifest, args=(t0, self.ports))
+        self._writer.start()
 
 
 class _DyadStatus:
@@ -475,7 +539,7 @@ def summary_lines(s: dict) -> list[str]:
             f"  {name}: {r['brain_steps']} brain steps ({r['brain_rate_hz']:.2f} Hz), latency "
             f"median {lat['median']:.1f} / p99 {lat['p99']:.1f} / max {lat['max']:.1f} ms, "
             f"merged {r['merged_steps']}, underruns {buf.get('underruns')}, "
-            f"final state {c.get('state')}, {what}"
+            f"gaps {r.get('gap_steps')}, final state {r.get('final_state')}, {what}"
         )
         for e in c.get("events", [])[-5:]:
             lines.append(f"      {e}")
