@@ -111,7 +111,7 @@ def serve(a) -> int:
             "pid": os.getpid(),
         },  # fmt: skip
     )
-    steps = merged = publish_failed = 0
+    steps = merged = gaps = publish_failed = 0
     try:
         while not stop.flag:
             if not rx.wait(0.2):
@@ -134,7 +134,8 @@ def serve(a) -> int:
             t_pub = time.monotonic()
             log.add(step_row(bs, t_obs, t_pub, published))
             steps += 1
-            merged += bs.consumed > 1
+            merged += bs.observed > 1  # fell behind: several observations at once
+            gaps += bs.consumed > bs.observed  # a step without its observation
             kl = [float(v) for v in bs.result.kl]
             _say(event="step", robot=a.robot, step=bs.step, latency_s=t_pub - t_obs,
                  consumed=bs.consumed, observed=bs.observed, kl=kl, F=bs.result.F,
@@ -142,7 +143,8 @@ def serve(a) -> int:
     finally:
         rx.close()
         producer.close()
-        summary = {"steps": steps, "merged_steps": merged, "stale": brain.stale_dropped,
+        summary = {"steps": steps, "merged_steps": merged, "gap_steps": gaps,
+                   "stale": brain.stale_dropped,
                    "publish_failed": publish_failed, "rejected_obs": rx.rejected}  # fmt: skip
         log.close({"summary": summary})
         _say(event="stopped", robot=a.robot, **summary)

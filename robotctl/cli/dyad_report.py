@@ -66,20 +66,27 @@ def load_run(run: str | Path) -> dict:
     return {"run": run, "manifest": manifest, "robots": robots, "summary": summary}
 
 
-def target_age(servo_t: np.ndarray, t_pub: np.ndarray, t_obs: np.ndarray, t0: float):
-    """Per servo cycle after t0: seconds since the trajectory in effect was published, and
-    since the observation it was inferred from was measured (NaN before the first one)."""
-    order = np.argsort(t_pub)
-    t_pub, t_obs = t_pub[order], t_obs[order]
-    sel = servo_t >= t0
-    t = servo_t[sel]
-    i = np.searchsorted(t_pub, t, side="right") - 1
+def target_age(servo_t, t_pub, t_first, t_obs, published, t0: float):
+    """Per servo cycle from t0 on, the age of the target it served: seconds since the
+    observation behind the trajectory in effect was measured. In effect at time t is the
+    newest trajectory published by t whose first point (its step k+1) is due by t: the
+    servo-rate buffer hands over to a new trajectory at its first timestamp. NaN before the
+    first one. Steps whose publish failed never took effect and are left out."""
+    keep = np.asarray(published, bool)
+    t_pub, t_first, t_obs = (np.asarray(v, float)[keep] for v in (t_pub, t_first, t_obs))
+    t = np.asarray(servo_t, float)
+    t = t[t >= t0]
+    age = np.full(len(t), np.nan)
+    # a trajectory takes effect at max(published, first point): newest effective one wins
+    start = np.maximum(t_pub, t_first)
+    order = np.argsort(start, kind="stable")
+    start, t_obs = start[order], t_obs[order]
+    # the newest obs among those started by t (steps are published in order, so the one
+    # started last is the newest)
+    i = np.searchsorted(start, t, side="right") - 1
     ok = i >= 0
-    age_pub = np.full(len(t), np.nan)
-    age_obs = np.full(len(t), np.nan)
-    age_pub[ok] = t[ok] - t_pub[i[ok]]
-    age_obs[ok] = t[ok] - t_obs[i[ok]]
-    return age_pub, age_obs
+    age[ok] = t[ok] - t_obs[i[ok]]
+    return age
 
 
 def _stats_ms(v) -> str:
@@ -100,27 +107,31 @@ def report(run: str | Path) -> list[str]:
         lines += [f"Outcome: {d['summary'].get('outcome')}", ""]
     lines += [
         "| robot | brain steps | brain rate (Hz) | latency med / p99 / max (ms) | merged steps "
-        "| underruns | missed deadlines | target age med / p99 / max (ms) | recovered log |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| gap steps | underruns | missed deadlines | target age med / p99 / max (ms) "
+        "| recovered log |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in d["robots"].items():
         b, s = r["brain"], r["servo"]
         steps = _col(b, "step") if b.num_rows else np.zeros(0)
         lat = _col(b, "latency_s") if b.num_rows else np.zeros(0)
         consumed = _col(b, "consumed") if b.num_rows else np.zeros(0)
+        observed = _col(b, "observed") if b.num_rows else np.zeros(0)
         span = (steps[-1] - steps[0]) / hz if len(steps) > 1 else 0.0
         rate = (len(steps) - 1) / span if span > 0 else 0.0
-        age_pub, _ = (
-            target_age(s["t"], _col(b, "t_published"), _col(b, "t_obs"), t0)
+        age = (
+            target_age(s["t"], _col(b, "t_published"), t0 + (steps + 1) / hz,
+                       _col(b, "t_obs"), _col(b, "published"), t0)
             if b.num_rows
-            else (np.zeros(0), None)
-        )
+            else np.zeros(0)
+        )  # fmt: skip
         und = int(s["underruns"][-1]) if len(s) else 0
         miss = int(s["missed_deadlines"][-1]) if len(s) else 0
         rec = bool(r["brain_meta"].get("recovered")) or bool(s.meta.get("recovered"))
         lines.append(
             f"| {name} | {len(steps)} | {rate:.2f} | {_stats_ms(lat)} | "
-            f"{int(np.sum(consumed > 1))} | {und} | {miss} | {_stats_ms(age_pub)} | {rec} |"
+            f"{int(np.sum(observed > 1))} | {int(np.sum(consumed > observed))} | {und} | {miss} "
+            f"| {_stats_ms(age)} | {rec} |"
         )
     lines.append("")
     figs = _figures(d, t0, hz)

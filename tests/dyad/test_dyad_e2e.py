@@ -89,8 +89,9 @@ def test_brain_and_servo_logs_are_consistent(normal_run):
         assert steps[-1] >= DURATION * BRAIN_HZ - 10, steps[-1]
         # nothing stopped the robot before the end (no watchdog, no e-stop)
         assert not [e for e in servo.events if e.kind.turns_torque_off]
-        consumed = col(b, "consumed")
-        assert int(np.sum(consumed > 1)) == r["merged_steps"]
+        consumed, observed = col(b, "consumed"), col(b, "observed")
+        assert int(np.sum(observed > 1)) == r["merged_steps"]
+        assert int(np.sum(consumed > observed)) == r["gap_steps"]
         assert consumed.sum() == steps[-1] + 1  # every step entered the window once
         span = (steps[-1] - steps[0]) / BRAIN_HZ
         assert r["brain_rate_hz"] == pytest.approx((len(steps) - 1) / span, rel=1e-9)
@@ -203,11 +204,14 @@ def test_kill9_of_one_worker_holds_then_torques_off_only_its_robot(
             proc.wait(10)
     log = output(tmp_path)
     assert "Traceback" not in log, log[-3000:]
-    assert proc.returncode == 0, log[-3000:]  # the run reached its end; the summary tells
+    # the run reached its end, but not with both robots driven: exit 1, and the outcome says so
+    assert proc.returncode == 1, log[-3000:]
     assert not any(any(torque_on(sim, r)) for r in ROBOTS)  # both off at the end
     d = load(out)
     s = d["summary"]
+    assert s["outcome"] == "robot torque-off before the end: op2_2"
     dead, alive = s["robots"]["op2_2"], s["robots"]["op2_1"]
+    assert dead["final_state"] == "TORQUE_OFF" and alive["final_state"] == "TRACKING"
     assert dead["worker_died"] and dead["worker_exit"] == -signal.SIGKILL
     assert "worker died" in log
     assert not alive["worker_died"] and alive["worker_exit"] == 0
@@ -258,8 +262,8 @@ def test_a_brain_slower_than_real_time_merges_and_the_loop_keeps_its_rate(
     t0 = d["manifest"]["t0"]
     for name in ROBOTS:
         r, b, servo = s["robots"][name], d[name]["brain"], d[name]["servo"]
-        consumed = col(b, "consumed")
-        assert r["merged_steps"] > 0 and r["merged_steps"] == int(np.sum(consumed > 1))
+        consumed, observed = col(b, "consumed"), col(b, "observed")
+        assert r["merged_steps"] > 0 and r["merged_steps"] == int(np.sum(observed > 1))
         assert r["worker_summary"]["merged_steps"] == r["merged_steps"]
         # merged, not lost: every brain step up to the last consumed entered the window once
         assert consumed.sum() == col(b, "step")[-1] + 1
