@@ -134,9 +134,17 @@ class DxlLink:
     # ---- recovery --------------------------------------------------------------------------
 
     def flush(self) -> None:
-        """Discard pending input, including a status packet still arriving (late or stray)."""
+        """Discard pending input, including a status packet still arriving (late or stray).
+
+        The silence waited for covers the answer to the instruction just sent: a failure is
+        often noticed before that answer starts (a stale packet was taken for it), and the
+        device first waits its return delay. A shorter silence lets that answer arrive after
+        the flush, to be taken for the retry's answer, and so on for every retry."""
         self.stats.flushes += 1
-        self.discard_input(max(20 * BITS_PER_BYTE / self.baud, 2e-4))  # 20 byte times of silence
+        port = self._port
+        byte_s = BITS_PER_BYTE / self.baud
+        pending_s = port.last_tx_len * byte_s + port.return_delay_ms / 1e3
+        self.discard_input(pending_s + max(20 * byte_s, 2e-4))  # + 20 byte times of silence
 
     def discard_input(self, quiet_s: float) -> None:
         """Read and drop input until nothing has arrived for `quiet_s` (at most 20 ms)."""

@@ -6,15 +6,20 @@ Cycles run back to back (no 8 ms pacing) to keep the tests short.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import os
 import time
+import tty
 
 import numpy as np
 import pytest
 
+from robotctl.bus.link import MAX_RETURN_DELAY_S, DxlLink
+from robotctl.bus.state import is_sub_controller
 from robotctl.errors import BusCorrupt, BusError, BusTimeout
-from robotctl.robot.control_table import MX28
+from robotctl.robot.control_table import CM730, CM_ID, MX28
 
 DEG = math.pi / 180
 pytestmark = pytest.mark.timeout(120)  # hang guard
@@ -160,6 +165,63 @@ def test_faults_during_set_up_end_in_typed_errors(bus_sim, make_bus, op2_config,
         bus_sim.clear_faults(robot)
     assert len(outcomes) == 4
     assert any(o != "ok" for o in outcomes) or b.stats.retries > 0
+
+
+def test_a_flush_waits_out_the_answer_to_the_last_instruction():
+    # After a failure the answer to the instruction just sent may not have started yet: the
+    # device first waits its return delay. The flush must stay until it could have begun.
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    link = DxlLink(os.ttyname(slave), 1_000_000, retries=0)
+    link.open()
+    try:
+
+        def shortest_flush() -> float:
+            took = []
+            for _ in range(5):
+                link.write(1, MX28.LED.address, b"\x01", confirm=False)  # 8 bytes, 80 us
+                t = time.monotonic()
+                link.flush()
+                took.append(time.monotonic() - t)
+            return min(took)
+
+        quiet = 20 * 10e-6  # 20 byte times at 1 Mbps
+        # Before configure() the return delay may be the register's largest, 508 us.
+        assert shortest_flush() >= 80e-6 + MAX_RETURN_DELAY_S + quiet
+        link.set_return_delay(0.0)
+        assert 80e-6 + quiet <= shortest_flush() < MAX_RETURN_DELAY_S
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_one_late_answer_does_not_desynchronise_the_retries(bus_sim, robot):
+    # One status packet arrives after its timeout, during the next PING: the SDK takes it
+    # for that PING's answer and READs the model number, whose status is then the PING's;
+    # the failure is noticed before the READ's own answer (a return delay away) has started.
+    # Unless the flush waits that answer out, the retry takes it for its own, and so on.
+    link = DxlLink(bus_sim.ports[robot], 1_000_000, retries=5, margin_s=0.05)
+    link.open()
+    rd = CM730.RETURN_DELAY_TIME.address
+    extra = 0  # retries beyond the first one
+    try:
+        link.write(CM_ID, rd, bytes([250]), confirm=True)  # 500 us, the MX-28's factory value
+        for _ in range(5):
+            bus_sim.set_fault(robot, extra_latency_s=0.1)
+            with pytest.raises(BusTimeout):
+                link.ping(CM_ID, retries=0)  # its answer is still to come, 0.1 s late
+            bus_sim.clear_faults(robot)
+            before = link.stats.retries
+            assert is_sub_controller(link.ping(CM_ID))
+            extra += max(link.stats.retries - before - 1, 0)
+        assert link.stats.corrupt >= 1  # the late answers were met
+        assert extra <= 2, f"{extra} retries beyond the first each took an earlier answer"
+    finally:
+        bus_sim.clear_faults(robot)
+        with contextlib.suppress(BusError):
+            link.write(CM_ID, rd, bytes([0]), confirm=True)
+        link.close()
 
 
 # Last in this module: the late answers it provokes keep the simulated wire busy for a while.
