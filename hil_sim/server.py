@@ -41,6 +41,13 @@ def raise_priority(nice: int | None = None) -> bool:
     A device on a wire must answer on time even when the machine is busy; a negative nice
     value makes the scheduler wake this process promptly. Needs privilege; a no-op without.
     $HIL_SIM_NICE overrides the default -10 (0 = leave the priority alone).
+
+    Linux shares the CPU between sessions first (autogroups, kernel.sched_autogroup_enabled)
+    and a nice value counts only inside its session: against everything else on the machine
+    the simulator would have one session's share, woken late (measured: 5-25 ms) when other
+    sessions keep the cores busy. A process that leads its own session (Simulator starts it
+    so) gives its group the same nice. One that does not, e.g. `robotctl sim` from a shell,
+    leaves the group alone: that would renice the whole shell session.
     """
     if nice is None:
         try:
@@ -51,9 +58,12 @@ def raise_priority(nice: int | None = None) -> bool:
         return False
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)
-        return True
     except (PermissionError, OSError):
         return False
+    if os.getsid(0) == os.getpid():
+        with contextlib.suppress(OSError), open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    return True
 
 
 def _prctl(option: int, arg: int) -> None:

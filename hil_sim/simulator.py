@@ -6,7 +6,10 @@ multiprocessing's spawn it never re-imports the caller's __main__) and talks to 
 socketpair with multiprocessing's Connection framing: each method is one request/response.
 stop() (also on __exit__, and at interpreter exit) ends the child by PID; the child also
 dies with its parent (PR_SET_PDEATHSIG: with the *thread* that started it, so start it from
-a thread that lives as long as the simulator should) and on EOF of the socket.
+a thread that lives as long as the simulator should) and on EOF of the socket. The child has
+a session of its own, so that its priority holds against other sessions' processes (see
+server.raise_priority); a terminal's Ctrl-C therefore reaches only the parent, which can
+still talk to the robots through the simulator while it shuts down, then stops it.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ class Simulator:
             str(theirs.fileno()),
             pass_fds=[theirs.fileno()],
             stdin=subprocess.DEVNULL,
+            start_new_session=True,  # its own scheduling group: see server.raise_priority
         )
         theirs.close()
         self._conn = conn = Connection(ours.detach())

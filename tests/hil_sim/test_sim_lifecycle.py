@@ -76,6 +76,23 @@ def test_realtime_mode_advances_on_its_own_and_serves_ports(sim_realtime):
     assert st["steps"] > 0 and st["ports"][OP2]["status_sent"] >= 20
 
 
+def test_the_simulator_priority_holds_against_other_sessions():
+    # Linux shares the CPU between sessions first (autogroups); a nice value counts only
+    # inside its session. The simulator leads a session of its own, whose group gets its nice.
+    sim = Simulator(SimConfig.default(), stepped=True).start()
+    try:
+        nice = os.getpriority(os.PRIO_PROCESS, sim.pid)
+        if nice >= 0:
+            pytest.skip("no privilege to raise the simulator's priority here")
+        assert os.getsid(sim.pid) == sim.pid != os.getsid(0)
+        group = Path(f"/proc/{sim.pid}/autogroup")
+        if not group.exists():
+            pytest.skip("this kernel has no autogroups")
+        assert group.read_text().split()[-2:] == ["nice", str(nice)]
+    finally:
+        sim.stop()
+
+
 def test_child_dies_with_its_parent(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(
