@@ -292,7 +292,7 @@ class DyadRun:
                 )
             ]
             tap = ObservationTap(links, t0, self.settings[0].brain_hz)
-            self._write_manifest(t0, ports)
+            self._write_manifest(t0, ports, sim.pid if sim is not None else None)
             for w in self.workers:
                 w.send({"t0": t0})
             self._event(f"dyad starts at t0 = {t0:.3f} (time.monotonic)")
@@ -335,7 +335,7 @@ class DyadRun:
         ctrl.run(duration=dur + START_MARGIN_S * 0.5)
         return t0
 
-    def _write_manifest(self, t0: float, ports) -> None:
+    def _write_manifest(self, t0: float, ports, sim_pid: int | None) -> None:
         m = {
             "format": "robotctl-dyad/1",
             "t0": t0,
@@ -363,6 +363,7 @@ class DyadRun:
                 )  # fmt: skip
             ],
             "sim": self.sim_enabled,
+            "sim_pid": sim_pid,  # the simulator server (None: real buses)
         }
         atomic_write_text(self.out / "manifest.json", json.dumps(m, indent=2))
 

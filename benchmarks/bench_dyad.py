@@ -1,0 +1,837 @@
+"""Live dyad timing: two brains, the controller and the simulator on this machine, in real time.
+
+Each run is a whole live dyad on the simulator (robotctl.cli.dyad.DyadRun, as `robotctl dyad
+--sim` runs it, in a child process of this one that is then the controller process) with
+paper settings (window 70, 200 iterations, 10 Hz, horizon 10). Several runs side by side in
+one invocation (`--runs`), each a backend with optional modifiers:
+
+  torch          the torch reference backend (the baseline: it will not keep up)
+  fast           the compiled kernels (the candidate)
+  fast+rt        the same with the servo loop SCHED_FIFO (`robotctl dyad --realtime`)
+  fast+rt+simrt  and the simulator server SCHED_FIFO 40 below the loop (as bench_controller
+                 does: the simulator stands in for the servos, which real robots do not run
+                 on the host's cores)
+
+Per run and robot: brain rate achieved, step latency (observation taken to trajectory
+published) median/p99/max and steps over 100 ms, merged steps (several observations
+consumed at once) and observations merged, buffer underruns and the time spent in them.
+Servo loop over the dyad (from the controller's run log, period_s / late_s per cycle; the
+loop statistics of summary.json cover the move to the first postures too): missed
+deadlines, p99/max period jitter, cycle and section times; each overrun that missed
+deadlines against the stall probe (stall_probe.py: a missed deadline inside a machine stall
+is the machine's). CPU share of every process (simulator server, each brain worker, the
+controller process and its threads, its torque guardian, the probes) from /proc/PID/stat
+utime+stime over the dyad, the machine's busy time and what others used of it, and the load
+average. Then a table of each run's figures against its baseline (fast: torch; X+mod: X) with
+their ratio; every figure goes to <out>/bench_dyad.json, each run's dyad folder beside it.
+
+    python benchmarks/bench_dyad.py --r1 r1.pt --r2 r2.pt             # torch vs fast, 120 s each
+    python benchmarks/bench_dyad.py --r1 r1.pt --r2 r2.pt --duration 30 --runs fast,fast+rt
+    python benchmarks/bench_dyad.py                # trains two small checkpoints first (say so)
+
+Differences from `robotctl dyad`, for the figures' sake (each printed with the results): the
+producer watchdog is off by default (`--producer-timeout`) so that a brain that does not keep
+up shows as a low rate and underruns instead of ending its robot's run after 2 s, and the
+bus watchdog is 1 s (`--bus-timeout`) so that a simulator stall on this shared machine shows
+as late cycles, as in bench_controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from stall_probe import StallProbe, attribute, stall_table
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+ROBOTS = ("op2_1", "op2_2")
+MODIFIERS = ("rt", "simrt")
+SIM_FIFO_PRIORITY = 40  # below the loop's 50 and the probes' 70 (bench_controller's choice)
+LATE_S = 0.1  # a brain step later than one brain period
+HZ = os.sysconf("SC_CLK_TCK")
+
+
+# ---- runs -----------------------------------------------------------------------------------
+
+
+def parse_run(spec: str) -> dict:
+    backend, *mods = spec.strip().split("+")
+    if backend not in ("fast", "torch"):
+        raise ValueError(f"--runs: {spec!r}: backend must be fast or torch")
+    bad = [m for m in mods if m not in MODIFIERS]
+    if bad or len(set(mods)) != len(mods):
+        raise ValueError(f"--runs: {spec!r}: modifiers are +rt and +simrt, each once")
+    if "simrt" in mods and "rt" not in mods:
+        raise ValueError(f"--runs: {spec!r}: +simrt needs +rt (the loop above the simulator)")
+    return {
+        "name": spec.strip(),
+        "backend": backend,
+        "realtime": "rt" in mods,
+        "sim_fifo": "simrt" in mods,
+    }
+
+
+def baseline_of(name: str, names: list[str]) -> str | None:
+    """fast is measured against torch; X+mod against X."""
+    if "+" in name:
+        base = name.rsplit("+", 1)[0]
+    else:
+        base = "torch" if name.startswith("fast") else None
+    return base if base in names else None
+
+
+# ---- /proc ----------------------------------------------------------------------------------
+
+
+def _stat_ticks(path: str) -> int | None:
+    """utime + stime (clock ticks) from a /proc/.../stat; None when the task is gone."""
+    try:
+        with open(path) as f:
+            s = f.read()
+    except OSError:
+        return None
+    fields = s[s.rindex(")") + 2 :].split()  # after "pid (comm) "
+    return int(fields[11]) + int(fields[12])  # fields 14 and 15 of proc(5)
+
+
+def proc_ticks(pid: int) -> int | None:
+    return _stat_ticks(f"/proc/{pid}/stat")
+
+
+def thread_ticks(pid: int) -> dict[int, int]:
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        t = _stat_ticks(f"/proc/{pid}/task/{tid}/stat")
+        if t is not None:
+            out[int(tid)] = t
+    return out
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                out += [int(c) for c in f.read().split()]
+    except OSError:
+        pass
+    return out
+
+
+def cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return ""
+
+
+def machine_ticks() -> tuple[int, int]:
+    """(busy, total) clock ticks of all CPUs from /proc/stat; busy excludes idle, iowait and
+    steal (steal is time the host did not run us at all: the stall probe's business)."""
+    with open("/proc/stat") as f:
+        vals = [int(v) for v in f.readline().split()[1:]]
+    user, nice, system, idle, iowait, irq, softirq, steal = vals[:8]
+    return user + nice + system + irq + softirq, sum(vals[:8])
+
+
+def loadavg() -> list[float]:
+    with open("/proc/loadavg") as f:
+        return [float(v) for v in f.read().split()[:3]]
+
+
+class CpuSampler:
+    """Samples CPU ticks of the given processes (and the threads of one of them) once a
+    second from `start()` on; share = ticks between a process's first and last sample over
+    the wall time between them. A process that ends keeps its last sample."""
+
+    def __init__(self, pids: dict[str, int], threads_of: int):
+        self.pids = pids
+        self.threads_of = threads_of
+        self.first: dict[str, tuple[float, int]] = {}
+        self.last: dict[str, tuple[float, int]] = {}
+        self.t_first: dict[int, tuple[float, int]] = {}
+        self.t_last: dict[int, tuple[float, int]] = {}
+        self.machine: list[tuple[float, int, int]] = []
+
+    def sample(self) -> None:
+        now = time.monotonic()
+        for name, pid in self.pids.items():
+            t = proc_ticks(pid)
+            if t is not None:
+                self.first.setdefault(name, (now, t))
+                self.last[name] = (now, t)
+        for tid, t in thread_ticks(self.threads_of).items():
+            self.t_first.setdefault(tid, (now, t))
+            self.t_last[tid] = (now, t)
+        self.machine.append((now, *machine_ticks()))
+
+    @staticmethod
+    def _share(a, b) -> float | None:
+        (t0, k0), (t1, k1) = a, b
+        return (k1 - k0) / HZ / (t1 - t0) if t1 > t0 else None
+
+    def result(self, thread_names: dict[int, str]) -> dict:
+        procs = {
+            n: {
+                "pid": self.pids[n],
+                "share": self._share(self.first[n], self.last[n]),
+                "seconds": self.last[n][0] - self.first[n][0],
+            }
+            for n in self.pids
+            if n in self.first
+        }
+        threads = {}
+        for tid in self.t_first:
+            name = thread_names.get(tid, f"tid {tid}")
+            share = self._share(self.t_first[tid], self.t_last[tid])
+            if share is not None:
+                threads[name] = threads.get(name, 0.0) + share
+        (ta, ba, _), (tb, bb, _) = self.machine[0], self.machine[-1]
+        busy = (bb - ba) / HZ / (tb - ta) if tb > ta else None
+        ours = sum(p["share"] or 0.0 for p in procs.values())
+        return {
+            "processes": procs,
+            "controller_threads": threads,
+            "machine_busy_cores": busy,
+            "ours_cores": ours,
+            "others_cores": busy - ours if busy is not None else None,
+            "cores": os.cpu_count(),
+        }
+
+
+# ---- the dyad, in a child process (the controller process) ---------------------------------
+
+
+def dyad_child(kw: dict) -> None:
+    """Run one DyadRun; output to <run>/dyad.log, extras to <run>/child.json."""
+    base = Path(kw["base"])
+    fd = os.open(base / "dyad.log", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    import robotctl.cli.dyad as dyad
+    from brain.settings import BrainSettings
+    from robotctl.cli.dyad import DyadRun
+
+    # torch's warm-up is four whole inference steps per worker, ~10 s each on a free core:
+    # minutes on this shared machine, past the dyad's 300 s.
+    dyad.READY_TIMEOUT_S = kw["ready_timeout"]
+    from robotctl.control.safety import SafetySettings
+
+    out = base / "dyad"
+    settings = [
+        BrainSettings(
+            window=kw["window"], iterations=kw["iterations"], seed=s, backend=kw["backend"]
+        )
+        for s in (0, 1)
+    ]
+    safety = SafetySettings(
+        producer_timeout_s=kw["producer_timeout"], bus_timeout_s=kw["bus_timeout"]
+    )
+    run = DyadRun(
+        kw["checkpoints"],
+        ROBOTS,
+        settings,
+        out,
+        sim=True,
+        realtime=kw["realtime"],
+        brain_nice=kw["brain_nice"],
+        safety=safety,
+    )
+    names: dict[int, str] = {}
+    done = threading.Event()
+
+    def watch_threads() -> None:
+        # The controller's bus threads are made when the dyad's run() starts, after the
+        # manifest: name every thread of this process then, for the per-thread CPU shares.
+        while not done.wait(0.2):
+            if (out / "manifest.json").exists():
+                time.sleep(1.0)
+                names.update({t.native_id: t.name for t in threading.enumerate()})
+                return
+
+    threading.Thread(target=watch_threads, daemon=True, name="bench-thread-names").start()
+    extra = {"error": None}
+    try:
+        extra["summary_outcome"] = run.run(kw["duration"])["outcome"]
+    except Exception as e:  # noqa: BLE001 - reported by the parent, with the log
+        extra["error"] = f"{type(e).__name__}: {e}"
+    finally:
+        done.set()
+        extra["threads"] = {str(k): v for k, v in names.items()}
+        extra["ready"] = {w.robot: w.ready for w in run.workers}
+        (base / "child.json").write_text(json.dumps(extra, indent=1, default=str))
+        sys.stdout.flush()
+
+
+def wait_manifest(path: Path, child, timeout: float) -> dict | None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if path.exists():
+            return json.loads(path.read_text())
+        if not child.is_alive():
+            return None
+        time.sleep(0.05)
+    return None
+
+
+def set_fifo(pid: int, prio: int) -> str:
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(prio))
+        return f"SCHED_FIFO {prio}"
+    except OSError as e:
+        return f"SCHED_OTHER ({e})"
+
+
+def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
+    base.mkdir(parents=True)
+    kw = {
+        "base": str(base),
+        "checkpoints": ckpts,
+        "backend": spec["backend"],
+        "realtime": spec["realtime"],
+        "duration": args.duration,
+        "window": args.window,
+        "iterations": args.iterations,
+        "brain_nice": args.brain_nice,
+        "producer_timeout": args.producer_timeout,
+        "bus_timeout": args.bus_timeout,
+        "ready_timeout": args.ready_timeout,
+    }
+    raw = {"spec": spec, "load_before": loadavg(), "t_wall_start": time.time()}
+    print(
+        f"\n[{spec['name']}] starting: simulator, two {spec['backend']} workers (warm-up), "
+        f"controller; load {fmt_load(raw['load_before'])}",
+        flush=True,
+    )
+    probe = StallProbe() if args.probe else None
+    if probe is not None:
+        probe.start()  # before the dyad: the probes' start-up must not fall into the run
+    child = mp.get_context("spawn").Process(target=dyad_child, args=(kw,), name="dyad")
+    child.start()
+    sampler = None
+    try:
+        # the workers' warm-up, then the move to the first postures
+        m = wait_manifest(base / "dyad" / "manifest.json", child, args.ready_timeout + 120)
+        if m is None:
+            raise RuntimeError(f"{spec['name']}: the dyad did not start (see {base}/dyad.log)")
+        raw["sim_scheduling"] = "SCHED_OTHER (dyad default)"
+        if spec["sim_fifo"]:
+            raw["sim_scheduling"] = set_fifo(m["sim_pid"], SIM_FIFO_PRIORITY)
+        pids = {
+            "simulator": m["sim_pid"],
+            **{f"worker {r['name']}": r["worker_pid"] for r in m["robots"]},
+            "controller": child.pid,
+        }
+        for c in children_of(child.pid):  # the torque guardian
+            if c not in pids.values() and "guardian" in cmdline(c):
+                pids["guardian"] = c
+        for i, p in enumerate(probe.pids if probe is not None else []):
+            pids[f"stall probe {i}"] = p
+        sampler = CpuSampler(pids, child.pid)
+        t0 = m["t0"]
+        time.sleep(max(0.0, t0 - time.monotonic()))
+        print(f"  dyad running for {args.duration:g} s from t0 = {t0:.3f}", flush=True)
+        t_stop = t0 + args.duration - 0.3  # the last sample while everything still runs
+        while child.is_alive() and time.monotonic() < t_stop:
+            sampler.sample()
+            time.sleep(min(1.0, max(0.0, t_stop - time.monotonic())))
+        sampler.sample()
+        raw["load_end"] = loadavg()
+        child.join(args.duration + 120)
+    finally:
+        if child.is_alive():  # by PID: SIGTERM e-stops the dyad (torque off), then SIGKILL
+            child.terminate()
+            child.join(30)
+            if child.is_alive():
+                child.kill()
+                child.join()
+        if probe is not None:
+            probe.stop()
+    raw["child_exit"] = child.exitcode
+    extra_path = base / "child.json"
+    extra = (
+        json.loads(extra_path.read_text()) if extra_path.exists() else {"error": "no child.json"}
+    )
+    if extra.get("error"):
+        raise RuntimeError(f"{spec['name']}: {extra['error']} (see {base}/dyad.log)")
+    names = {int(k): v for k, v in extra["threads"].items()}
+    raw["cpu"] = sampler.result(names)
+    raw["ready"] = extra["ready"]
+    raw["probe"] = probe.result if probe is not None else None
+    return analyse(base / "dyad", raw, args)
+
+
+# ---- figures --------------------------------------------------------------------------------
+
+
+def pcts(v) -> dict:
+    v = np.asarray(v, float)
+    if not len(v):
+        return {"median": None, "p99": None, "max": None}
+    return {
+        "median": float(np.median(v)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+    }
+
+
+def ms(d: dict) -> dict:
+    return {k: (v * 1e3 if v is not None else None) for k, v in d.items()}
+
+
+def cpu_per_step(proc: dict | None, steps: int) -> float | None:
+    if not proc or not steps or proc["share"] is None:
+        return None
+    return proc["share"] * proc["seconds"] / steps * 1e3
+
+
+def analyse(run: Path, raw: dict, args) -> dict:
+    from brain.steplog import read_step_log
+    from robotctl.control.runlog import read_run_log
+
+    manifest = json.loads((run / "manifest.json").read_text())
+    summary = json.loads((run / "summary.json").read_text())
+    t0 = manifest["t0"]
+    logs = {r: read_run_log(run / f"{r}.parquet") for r in ROBOTS}
+    robots = {}
+    t_end = t0
+    for r in ROBOTS:
+        lg = logs[r]
+        sel = lg["t"] >= t0
+        t_end = max(t_end, float(lg["t"][sel][-1]) if sel.any() else t0)
+    dyad_s = t_end - t0
+    for r in ROBOTS:
+        s = summary["robots"][r]
+        # Every step's figures come from the brain log; the worker's step lines (what
+        # summary.json's counts are made of) are the fallback when the log lost steps: a
+        # worker killed mid-step (its SIGTERM waits for the step; the dyad kills it after
+        # 10 s) keeps only its complete blocks of 10 steps.
+        try:
+            table, _ = read_step_log(run / f"{r}.brain.parquet")
+            lat = table.column("latency_s").to_numpy()
+            consumed = table.column("consumed").to_numpy()
+        except FileNotFoundError:
+            lat = consumed = np.zeros(0)
+        steps = s["brain_steps"]
+        whole = len(lat) == steps
+        c = s["controller"]
+        lg = logs[r]
+        sel = lg["t"] >= t0
+        und = lg["buffer_state"][sel] == 2  # BufferState.UNDERRUN
+        ws = s["worker_summary"] or {}
+        robots[r] = {
+            "brain_steps": steps,
+            "brain_log_steps": int(len(lat)),
+            "brain_rate_hz": steps / dyad_s if dyad_s > 0 else 0.0,
+            "latency_ms": ms(pcts(lat)) if whole else dict(s["latency_ms"]),
+            # from the log's steps alone when it lost some (then "at least")
+            "steps_over_100ms": int(np.sum(lat > LATE_S)),
+            "merged_steps": s["merged_steps"],
+            "observations_merged": int(np.sum(np.maximum(consumed - 1, 0))),
+            "underruns": c["buffer"]["underruns"],
+            "underrun_time_fraction": float(und.mean()) if len(und) else None,
+            "buffer_accepted": c["buffer"]["accepted"],
+            "buffer_rejected": c["buffer"]["rejected"],
+            "stale_observations": ws.get("stale"),
+            "publish_failed": ws.get("publish_failed"),
+            "final_state": c["state"],
+            "worker_exit": s["worker_exit"],
+            "worker_died": s["worker_died"],
+            "warm_s": (raw["ready"].get(r) or {}).get("warm_s"),
+            # the worker's CPU time per brain step: inference cost, whatever the waiting
+            "cpu_ms_per_step": cpu_per_step(raw["cpu"]["processes"].get(f"worker {r}"), steps),
+            "sections_ms": {
+                k: ms(pcts(lg[f"{k}_s"][sel])) for k in ("cycle", "read", "compute", "write")
+            },
+            "events": c["events"],
+        }
+    # The loop-wide columns are the same in both robots' logs: read them from the first.
+    lg = logs[ROBOTS[0]]
+    sel = np.flatnonzero(lg["t"] >= t0)
+    period = lg["period_s"][sel[1:]]  # the first cycle of a run() has no previous start
+    nominal = 1.0 / summary["loop"]["nominal_hz"]
+    jitter = np.abs(period - nominal)
+    missed_log = int(lg["missed_deadlines"][sel[-1]] - lg["missed_deadlines"][sel[0]])
+    events = [e for e in summary["loop"]["overrun_events"] if t0 <= e["start"] <= t_end]
+    loop = {
+        "scheduling": summary["loop"]["scheduling"],
+        "simulator_scheduling": raw["sim_scheduling"],
+        "cycles": int(len(sel)),
+        "rate_hz": (len(sel) - 1) / dyad_s if dyad_s > 0 else 0.0,
+        "missed_deadlines": int(sum(e["missed"] for e in events)),
+        "missed_deadlines_runlog": missed_log,
+        "overruns": len(events),
+        "jitter_ms": ms(pcts(jitter)),
+        "period_ms": ms(pcts(period)),
+        "late_ms": ms(pcts(lg["late_s"][sel])),
+        "summary_json": {k: v for k, v in summary["loop"].items() if k != "overrun_events"},
+    }
+    if raw["probe"] is not None:
+        a = attribute(events, raw["probe"]["stalls"])
+        loop["missed_in_stalls"] = a["missed_in_stalls"]
+        loop["missed_outside_stalls"] = a["missed_outside"]
+        loop["missed_events"] = [
+            {
+                "at_s": e["event"]["start"] - t0,
+                "cycle_ms": e["event"]["cycle_s"] * 1e3,
+                "late_ms": e["event"]["late_s"] * 1e3,
+                "missed": e["event"]["missed"],
+                "sections_ms": {k: v * 1e3 for k, v in e["event"]["sections_s"].items()},
+                "stalled_ms": {str(k): v * 1e3 for k, v in e["stalled_s"].items()},
+            }
+            for e in a["events"]
+        ]
+        p = raw["probe"]
+        in_run = [s for s in p["stalls"] if t0 <= s[1] <= t_end]
+        loop["probe_stalls_in_dyad"] = {
+            ">2ms": sum(s[2] > 0.002 for s in in_run),
+            ">8ms": sum(s[2] > 0.008 for s in in_run),
+            "max_ms": max((s[2] for s in in_run), default=0.0) * 1e3,
+            "steal_s": p["steal_s"],
+        }
+    return {
+        "name": raw["spec"]["name"],
+        "spec": raw["spec"],
+        "run_folder": str(run),
+        "duration_s": dyad_s,
+        "outcome": summary["outcome"],
+        "load_before": raw["load_before"],
+        "load_end": raw["load_end"],
+        "robots": robots,
+        "loop": loop,
+        "cpu": raw["cpu"],
+        "observations": summary["observations"],
+        "settings": {
+            "window": args.window,
+            "iterations": args.iterations,
+            "brain_nice": args.brain_nice,
+            "producer_timeout_s": args.producer_timeout,
+            "bus_timeout_s": args.bus_timeout,
+            "backend": raw["spec"]["backend"],
+            "realtime": raw["spec"]["realtime"],
+        },
+        "probe": raw["probe"],
+    }
+
+
+# ---- printing -------------------------------------------------------------------------------
+
+
+def fmt_load(la) -> str:
+    return "/".join(f"{v:.2f}" for v in la) + " (1/5/15 min)"
+
+
+def f(v, nd=1) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def show(res: dict) -> None:
+    lp = res["loop"]
+    print(
+        f"\n[{res['name']}] dyad {res['duration_s']:.1f} s, outcome {res['outcome']}; load "
+        f"before {fmt_load(res['load_before'])}, at the end {fmt_load(res['load_end'])}"
+    )
+    print(f"  servo loop: {lp['scheduling']}; simulator: {lp['simulator_scheduling']}")
+    for r, d in res["robots"].items():
+        lat = d["latency_ms"]
+        print(
+            f"  {r}: {d['brain_steps']} brain steps = {d['brain_rate_hz']:.2f} Hz; latency "
+            f"median {f(lat['median'])} / p99 {f(lat['p99'])} / max {f(lat['max'])} ms, "
+            f"{d['steps_over_100ms']} over 100 ms; merged steps {d['merged_steps']} "
+            f"({d['observations_merged']} observations merged); underruns {d['underruns']} "
+            f"({100 * (d['underrun_time_fraction'] or 0):.1f} % of the time)"
+        )
+        rej = ", ".join(f"{k} {v}" for k, v in d["buffer_rejected"].items()) or "none"
+        print(
+            f"    worker CPU {f(d['cpu_ms_per_step'])} ms per step; warm-up {f(d['warm_s'])} s;"
+            f" trajectories accepted {d['buffer_accepted']}, rejected {rej}; worker exit "
+            f"{d['worker_exit']}; final state {d['final_state']}"
+        )
+        if d["brain_log_steps"] != d["brain_steps"]:
+            print(
+                f"    brain log has {d['brain_log_steps']} of the {d['brain_steps']} steps "
+                "(worker killed mid-step): latency from its step lines, the counts from the "
+                "log are lower bounds"
+            )
+        secs = "  ".join(
+            f"{k} {f(v['median'], 2)}/{f(v['p99'], 2)}/{f(v['max'], 1)}"
+            for k, v in d["sections_ms"].items()
+        )
+        print(f"    servo cycle sections median/p99/max ms: {secs}")
+        ev = d["events"][2:]  # after "torque on" and the first HOLD -> TRACKING
+        if ev:
+            more = f" (and {len(ev) - 3} before)" if len(ev) > 3 else ""
+            print(f"    {len(ev)} later events, the last{more}: " + "; ".join(ev[-3:]))
+    j, per, late = lp["jitter_ms"], lp["period_ms"], lp["late_ms"]
+    print(
+        f"  servo loop: {lp['cycles']} cycles = {lp['rate_hz']:.2f} Hz; missed deadlines "
+        f"{lp['missed_deadlines']} in {lp['overruns']} overruns (run log: "
+        f"{lp['missed_deadlines_runlog']}); period jitter p99 {f(j['p99'], 3)} / max "
+        f"{f(j['max'], 1)} ms; period p99 {f(per['p99'], 2)} ms; start late p99 "
+        f"{f(late['p99'], 3)} ms"
+    )
+    sj = lp["summary_json"]
+    print(
+        f"  summary.json loop (incl. the move to the first postures): {sj['cycles']} cycles, "
+        f"missed {sj['missed_deadlines']}, overruns {sj['overruns']}, jitter p99 "
+        f"{sj['jitter_p99_ms']:.3f} / max {sj['jitter_max_ms']:.1f} ms"
+    )
+    if "missed_in_stalls" in lp:
+        ps = lp["probe_stalls_in_dyad"]
+        print(
+            f"  machine stalls during the dyad (probe): {ps['>2ms']} > 2 ms, {ps['>8ms']} > 8 ms,"
+            f" max {ps['max_ms']:.1f} ms; missed deadlines inside machine stalls "
+            f"{lp['missed_in_stalls']}, outside {lp['missed_outside_stalls']}"
+        )
+        for line in stall_table(res["probe"]):
+            print(f"    {line}")
+        for e in lp["missed_events"][:12]:
+            top = sorted(e["sections_ms"].items(), key=lambda kv: -kv[1])[:2]
+            stalled = ", ".join(f"cpu {c} {v:.1f} ms" for c, v in e["stalled_ms"].items())
+            print(
+                f"    at {e['at_s']:7.2f} s: cycle {e['cycle_ms']:6.1f} ms, missed {e['missed']}"
+                f" (longest: {', '.join(f'{k} {v:.1f}' for k, v in top)} ms); "
+                + (f"stalled {stalled}" if stalled else "no machine stall")
+            )
+        if len(lp["missed_events"]) > 12:
+            print(f"    ... {len(lp['missed_events']) - 12} more in the JSON")
+    cpu = res["cpu"]
+    print(f"  CPU share (of one core, over {cpu['processes']['controller']['seconds']:.0f} s):")
+    for n, p in cpu["processes"].items():
+        print(f"    {n:16s} pid {p['pid']:7d}  {100 * (p['share'] or 0):6.1f} %")
+    th = sorted(cpu["controller_threads"].items(), key=lambda kv: -kv[1])
+    print("    controller threads: " + ", ".join(f"{n} {100 * v:.1f} %" for n, v in th[:8]))
+    print(
+        f"    machine: {cpu['machine_busy_cores']:.2f} of {cpu['cores']} cores busy, this "
+        f"benchmark {cpu['ours_cores']:.2f}, others {cpu['others_cores']:.2f}"
+    )
+
+
+def rows(res: dict) -> dict[str, float | None]:
+    """The figures compared across runs (ratio = candidate / baseline)."""
+    out = {}
+    for r, d in res["robots"].items():
+        out[f"{r} brain rate Hz"] = d["brain_rate_hz"]
+        out[f"{r} latency median ms"] = d["latency_ms"]["median"]
+        out[f"{r} latency p99 ms"] = d["latency_ms"]["p99"]
+        out[f"{r} latency max ms"] = d["latency_ms"]["max"]
+        out[f"{r} steps > 100 ms"] = d["steps_over_100ms"]
+        out[f"{r} merged steps"] = d["merged_steps"]
+        out[f"{r} underruns"] = d["underruns"]
+        out[f"{r} cpu ms per step"] = d["cpu_ms_per_step"]
+    lp = res["loop"]
+    out["loop missed deadlines"] = lp["missed_deadlines"]
+    if "missed_outside_stalls" in lp:
+        out["loop missed outside stalls"] = lp["missed_outside_stalls"]
+    out["loop jitter p99 ms"] = lp["jitter_ms"]["p99"]
+    out["loop jitter max ms"] = lp["jitter_ms"]["max"]
+    for n, p in res["cpu"]["processes"].items():
+        if not n.startswith("stall probe"):
+            out[f"cpu {n} %"] = 100 * (p["share"] or 0.0)
+    out["cpu others (cores)"] = res["cpu"]["others_cores"]
+    out["load 1 min at end"] = res["load_end"][0]
+    return out
+
+
+def compare(base: dict, cand: dict) -> dict:
+    b, c = rows(base), rows(cand)
+    print(f"\n{cand['name']} (candidate) vs {base['name']} (baseline):")
+    print(f"  {'':28s} {base['name']:>12s} {cand['name']:>12s}   ratio")
+    out = {}
+    for k in b:
+        bv, cv = b[k], c.get(k)
+        ratio = cv / bv if bv and cv is not None else None
+        out[k] = {"baseline": bv, "candidate": cv, "ratio": ratio}
+        print(
+            f"  {k:28s} {f(bv, 2):>12s} {f(cv, 2):>12s}   "
+            + (f"x{ratio:.3g}" if ratio is not None else "-")
+        )
+    return out
+
+
+def targets(res: dict) -> dict:
+    """Issue 11's targets, met or not."""
+    rb = res["robots"].values()
+    lp = res["loop"]
+    return {
+        "brains hold 10 Hz": all(d["brain_rate_hz"] >= 9.95 for d in rb),
+        "brain p99 latency < 100 ms": all((d["latency_ms"]["p99"] or 1e9) < 100 for d in rb),
+        "zero underruns": all(d["underruns"] == 0 for d in rb),
+        "servo p99 jitter <= 1 ms": (lp["jitter_ms"]["p99"] or 1e9) <= 1.0,
+    }
+
+
+# ---- checkpoints ----------------------------------------------------------------------------
+
+
+def train_checkpoints(out: Path, epochs: int) -> list[str]:
+    """Two small brains as the study's pair (R1: A20B80C, w 0.005; R2: A80B20C, w 3.4)."""
+    print(
+        f"no --r1/--r2: training two SMALL checkpoints first ({epochs} epochs each with the "
+        f"fast backend, not the study's 80,000): the timing does not depend on how well "
+        f"they are trained, only on the network's size (paper layers)",
+        flush=True,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    ckpts = []
+    for name, pfsm, w in (("r1", "A20B80C", 0.005), ("r2", "A80B20C", 3.4)):
+        seqs, ckpt = out / f"{name}_seqs.npz", out / f"{name}.pt"
+        for argv in (
+            ["brain", "synth", "--out", str(seqs), "--pfsm", pfsm],
+            [
+                "train",
+                "--data",
+                str(seqs),
+                "--w",
+                str(w),
+                "--epochs",
+                str(epochs),
+                "--out",
+                str(ckpt),
+                "--backend",
+                "fast",
+                "--quiet",
+            ],
+        ):
+            t = time.monotonic()
+            subprocess.run(
+                [sys.executable, "-m", "robotctl.cli", *argv],
+                check=True,
+                env=dict(os.environ, PYTHONPATH=str(ROOT)),
+            )
+            print(f"  robotctl {' '.join(argv)}  ({time.monotonic() - t:.0f} s)", flush=True)
+        ckpts.append(str(ckpt))
+    return ckpts
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=120.0, help="s of dyad per run (120)")
+    ap.add_argument(
+        "--runs",
+        default="torch,fast",
+        help="comma-separated runs: fast|torch[+rt[+simrt]] (default torch,fast)",
+    )
+    ap.add_argument("--r1", help="robot 1's checkpoint (default: train a small one)")
+    ap.add_argument("--r2", help="robot 2's checkpoint (default: train a small one)")
+    ap.add_argument("--train-epochs", type=int, default=300, help="epochs when training (300)")
+    ap.add_argument("--out", help="output folder (default runs/bench-dyad-<time>)")
+    ap.add_argument("--window", type=int, default=None, help="brain window (paper: 70)")
+    ap.add_argument("--iterations", type=int, default=None, help="per brain step (paper: 200)")
+    ap.add_argument("--brain-nice", type=int, default=5, help="workers' niceness (dyad's 5)")
+    ap.add_argument(
+        "--producer-timeout",
+        type=float,
+        default=None,
+        help="s without targets before torque off (default off; the dyad's is 2)",
+    )
+    ap.add_argument(
+        "--bus-timeout",
+        type=float,
+        default=1.0,
+        help="s without servo answers before torque off (1; the dyad's is 0.2)",
+    )
+    ap.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=1200.0,
+        help="s for the workers' warm-up (1200; the dyad's is 300, too short for torch here)",
+    )
+    ap.add_argument(
+        "--probe-alone",
+        type=float,
+        default=15.0,
+        metavar="SECONDS",
+        help="stall probe with nothing of ours running, first (15; 0: skip)",
+    )
+    ap.add_argument(
+        "--no-probe", dest="probe", action="store_false", help="no stall probes alongside the runs"
+    )
+    args = ap.parse_args()
+    from robotctl.defaults import ITERATIONS, WINDOW
+
+    args.window = args.window or WINDOW
+    args.iterations = args.iterations or ITERATIONS
+    try:
+        specs = [parse_run(s) for s in args.runs.split(",") if s.strip()]
+    except ValueError as e:
+        ap.error(str(e))
+    names = [s["name"] for s in specs]
+    if len(set(names)) != len(names) or not specs:
+        ap.error(f"--runs: {args.runs!r}: give each run once")
+    if args.duration <= 1:
+        ap.error("--duration must be > 1 s")
+    if bool(args.r1) != bool(args.r2):
+        ap.error("give both --r1 and --r2, or neither (then two small ones are trained)")
+    out = Path(args.out or f"runs/bench-dyad-{time.strftime('%Y%m%d-%H%M%S')}")
+    if out.exists() and any(out.iterdir()):
+        ap.error(f"{out}: exists and is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    print(
+        f"{os.cpu_count()} cores; load {fmt_load(loadavg())}; paper settings: window "
+        f"{args.window}, {args.iterations} iterations, 10 Hz; brains at nice "
+        f"{args.brain_nice}; watchdogs: producer "
+        f"{'off' if args.producer_timeout is None else f'{args.producer_timeout:g} s'}, bus "
+        f"{args.bus_timeout:g} s",
+        flush=True,
+    )
+    ckpts = (
+        [args.r1, args.r2] if args.r1 else train_checkpoints(out / "checkpoints", args.train_epochs)
+    )
+    report = {
+        "argv": sys.argv,
+        "cores": os.cpu_count(),
+        "checkpoints": ckpts,
+        "trained_here": not args.r1,
+        "runs": {},
+        "comparisons": {},
+    }
+    if args.probe and args.probe_alone > 0:
+        la = loadavg()
+        with StallProbe() as probe:
+            time.sleep(args.probe_alone)
+        report["probe_alone"] = dict(probe.result, load_before=la, load_end=loadavg())
+        print(
+            f"\n[probe alone, {args.probe_alone:g} s, nothing of this benchmark running; load "
+            f"{fmt_load(la)}]"
+        )
+        for line in stall_table(probe.result):
+            print(f"  {line}")
+    results = {}
+    for spec in specs:
+        res = one_run(spec, args, ckpts, out / spec["name"])
+        res["targets"] = targets(res)
+        results[spec["name"]] = res
+        report["runs"][spec["name"]] = res
+        show(res)
+        (out / "bench_dyad.json").write_text(json.dumps(report, indent=1, default=str))
+    for name in names:
+        base = baseline_of(name, names)
+        if base is not None:
+            report["comparisons"][f"{name} vs {base}"] = compare(results[base], results[name])
+    print("\nissue 11 targets (10 Hz, p99 < 100 ms, 0 underruns, servo p99 jitter <= 1 ms):")
+    for name, res in results.items():
+        t = res["targets"]
+        print(f"  {name:14s} " + "; ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in t.items()))
+    (out / "bench_dyad.json").write_text(json.dumps(report, indent=1, default=str))
+    print(f"\nall figures: {out / 'bench_dyad.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
