@@ -11,6 +11,11 @@ one invocation (`--runs`), each a backend with optional modifiers:
   fast+rt+simrt  and the simulator server SCHED_FIFO 40 below the loop (as bench_controller
                  does: the simulator stands in for the servos, which real robots do not run
                  on the host's cores)
+  fast+pin       each brain worker pinned to a core of its own (worker i on cpu i), the
+                 rest left to the scheduler
+  fast+rt+simrt+brainrt  the brain workers SCHED_FIFO 10 too, below the simulator and the
+                 loop but above every SCHED_OTHER task of the machine (modifiers combine;
+                 +simrt needs +rt, +brainrt needs +simrt)
 
 Per run and robot: brain rate achieved, step latency (observation taken to trajectory
 published) median/p99/max and steps over 100 ms, merged steps (several observations
@@ -55,8 +60,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 ROBOTS = ("op2_1", "op2_2")
-MODIFIERS = ("rt", "simrt")
+MODIFIERS = ("rt", "simrt", "brainrt", "pin")
 SIM_FIFO_PRIORITY = 40  # below the loop's 50 and the probes' 70 (bench_controller's choice)
+BRAIN_FIFO_PRIORITY = 10  # below the simulator: the brains take what the servos leave
 LATE_S = 0.1  # a brain step later than one brain period
 HZ = os.sysconf("SC_CLK_TCK")
 
@@ -70,14 +76,18 @@ def parse_run(spec: str) -> dict:
         raise ValueError(f"--runs: {spec!r}: backend must be fast or torch")
     bad = [m for m in mods if m not in MODIFIERS]
     if bad or len(set(mods)) != len(mods):
-        raise ValueError(f"--runs: {spec!r}: modifiers are +rt and +simrt, each once")
+        raise ValueError(f"--runs: {spec!r}: modifiers are +rt, +simrt, +brainrt, +pin, each once")
     if "simrt" in mods and "rt" not in mods:
         raise ValueError(f"--runs: {spec!r}: +simrt needs +rt (the loop above the simulator)")
+    if "brainrt" in mods and "simrt" not in mods:
+        raise ValueError(f"--runs: {spec!r}: +brainrt needs +simrt (brains below the servos)")
     return {
         "name": spec.strip(),
         "backend": backend,
         "realtime": "rt" in mods,
         "sim_fifo": "simrt" in mods,
+        "pin": "pin" in mods,
+        "brain_fifo": "brainrt" in mods,
     }
 
 
@@ -104,21 +114,73 @@ def _stat_ticks(path: str) -> int | None:
     return int(fields[11]) + int(fields[12])  # fields 14 and 15 of proc(5)
 
 
-def proc_ticks(pid: int) -> int | None:
-    return _stat_ticks(f"/proc/{pid}/stat")
+def run_delay_s(task_dir: str) -> float:
+    """Time the task has been runnable but waiting for a CPU (/proc/.../schedstat, field 2);
+    0 when the task is gone."""
+    try:
+        with open(f"{task_dir}/schedstat") as f:
+            return int(f.read().split()[1]) / 1e9
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
-def thread_ticks(pid: int) -> dict[int, int]:
+def proc_times(pid: int) -> tuple[float, float] | None:
+    """(CPU s, runqueue wait s) of a process: utime + stime of all its threads, and the run
+    delay summed over its live threads. None when the process is gone."""
+    ticks = _stat_ticks(f"/proc/{pid}/stat")
+    if ticks is None:
+        return None
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    return ticks / HZ, sum(run_delay_s(f"/proc/{pid}/task/{t}") for t in tids)
+
+
+def thread_times(pid: int) -> dict[int, tuple[float, float]]:
     out = {}
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
         return out
     for tid in tids:
-        t = _stat_ticks(f"/proc/{pid}/task/{tid}/stat")
+        d = f"/proc/{pid}/task/{tid}"
+        t = _stat_ticks(f"{d}/stat")
         if t is not None:
-            out[int(tid)] = t
+            out[int(tid)] = (t / HZ, run_delay_s(d))
     return out
+
+
+def all_ticks() -> dict[int, int]:
+    """utime + stime of every process on the machine (to name what else used the CPUs)."""
+    out = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            t = _stat_ticks(f"/proc/{d}/stat")
+            if t is not None:
+                out[int(d)] = t
+    return out
+
+
+def sched_info(pid: int) -> str:
+    """Policy, nice and autogroup of a process: with autogroups (a kernel default) the
+    scheduler first shares the CPUs fairly between sessions, and nice only orders the tasks
+    of one session."""
+    parts = []
+    try:
+        pol = os.sched_getscheduler(pid)
+        names = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO"}
+        prio = os.sched_getparam(pid).sched_priority
+        parts.append(names.get(pol, f"policy {pol}") + (f" {prio}" if prio else ""))
+        parts.append(f"nice {os.getpriority(os.PRIO_PROCESS, pid)}")
+    except OSError:
+        return "gone"
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            parts.append(f.read().split()[0].lstrip("/"))
+    except (OSError, IndexError):
+        pass
+    return ", ".join(parts)
 
 
 def children_of(pid: int) -> list[int]:
@@ -155,52 +217,69 @@ def loadavg() -> list[float]:
 
 
 class CpuSampler:
-    """Samples CPU ticks of the given processes (and the threads of one of them) once a
-    second from `start()` on; share = ticks between a process's first and last sample over
-    the wall time between them. A process that ends keeps its last sample."""
+    """Samples the CPU time and runqueue wait of the given processes (and of each thread of
+    one of them) once a second; a share is the difference between a task's first and last
+    sample over the wall time between them. A process that ends keeps its last sample."""
 
     def __init__(self, pids: dict[str, int], threads_of: int):
         self.pids = pids
         self.threads_of = threads_of
-        self.first: dict[str, tuple[float, int]] = {}
-        self.last: dict[str, tuple[float, int]] = {}
-        self.t_first: dict[int, tuple[float, int]] = {}
-        self.t_last: dict[int, tuple[float, int]] = {}
+        self.sched = {n: sched_info(p) for n, p in pids.items()}
+        self.first: dict = {}  # name or tid -> (t, cpu s, wait s)
+        self.last: dict = {}
         self.machine: list[tuple[float, int, int]] = []
+        self.everyone: list[tuple[float, dict[int, int]]] = []
+
+    def _keep(self, key, now: float, v) -> None:
+        self.first.setdefault(key, (now, *v))
+        self.last[key] = (now, *v)
 
     def sample(self) -> None:
         now = time.monotonic()
         for name, pid in self.pids.items():
-            t = proc_ticks(pid)
-            if t is not None:
-                self.first.setdefault(name, (now, t))
-                self.last[name] = (now, t)
-        for tid, t in thread_ticks(self.threads_of).items():
-            self.t_first.setdefault(tid, (now, t))
-            self.t_last[tid] = (now, t)
+            v = proc_times(pid)
+            if v is not None:
+                self._keep(name, now, v)
+        for tid, v in thread_times(self.threads_of).items():
+            self._keep(tid, now, v)
         self.machine.append((now, *machine_ticks()))
+        self.everyone.append((now, all_ticks()))
+        del self.everyone[1:-1]  # the first and the newest
 
-    @staticmethod
-    def _share(a, b) -> float | None:
-        (t0, k0), (t1, k1) = a, b
-        return (k1 - k0) / HZ / (t1 - t0) if t1 > t0 else None
+    def others(self, n: int = 5) -> list[dict]:
+        """The n processes not ours that used the most CPU between first and last sample."""
+        (ta, a), (tb, b) = self.everyone[0], self.everyone[-1]
+        ours = set(self.pids.values())
+        used = sorted(((b[p] - a[p], p) for p in b if p in a and p not in ours), reverse=True)[:n]
+        return [
+            {"pid": p, "share": d / HZ / (tb - ta), "cmd": cmdline(p)[:80],
+             "scheduling": sched_info(p)}
+            for d, p in used if d > 0 and tb > ta
+        ]  # fmt: skip
+
+    def _shares(self, key) -> tuple[float | None, float | None, float]:
+        (t0, c0, w0), (t1, c1, w1) = self.first[key], self.last[key]
+        if t1 <= t0:
+            return None, None, 0.0
+        return (c1 - c0) / (t1 - t0), (w1 - w0) / (t1 - t0), t1 - t0
 
     def result(self, thread_names: dict[int, str]) -> dict:
-        procs = {
-            n: {
-                "pid": self.pids[n],
-                "share": self._share(self.first[n], self.last[n]),
-                "seconds": self.last[n][0] - self.first[n][0],
-            }
-            for n in self.pids
-            if n in self.first
-        }
-        threads = {}
-        for tid in self.t_first:
-            name = thread_names.get(tid, f"tid {tid}")
-            share = self._share(self.t_first[tid], self.t_last[tid])
-            if share is not None:
-                threads[name] = threads.get(name, 0.0) + share
+        procs = {}
+        for n, pid in self.pids.items():
+            if n in self.first:
+                share, wait, secs = self._shares(n)
+                procs[n] = {"pid": pid, "share": share, "wait_share": wait, "seconds": secs,
+                            "scheduling": self.sched[n]}  # fmt: skip
+        threads: dict[str, dict] = {}
+        for key in self.first:
+            if isinstance(key, int):
+                share, wait, _ = self._shares(key)
+                if share is not None:
+                    th = threads.setdefault(
+                        thread_names.get(key, f"tid {key}"), {"share": 0.0, "wait_share": 0.0}
+                    )
+                    th["share"] += share
+                    th["wait_share"] += wait
         (ta, ba, _), (tb, bb, _) = self.machine[0], self.machine[-1]
         busy = (bb - ba) / HZ / (tb - ta) if tb > ta else None
         ours = sum(p["share"] or 0.0 for p in procs.values())
@@ -210,6 +289,7 @@ class CpuSampler:
             "machine_busy_cores": busy,
             "ours_cores": ours,
             "others_cores": busy - ours if busy is not None else None,
+            "others_top": self.others(),
             "cores": os.cpu_count(),
         }
 
@@ -274,6 +354,9 @@ def dyad_child(kw: dict) -> None:
         done.set()
         extra["threads"] = {str(k): v for k, v in names.items()}
         extra["ready"] = {w.robot: w.ready for w in run.workers}
+        # every step's latency from the worker's step lines: complete even when the worker
+        # was killed mid-step and its brain log lost its last block
+        extra["latencies"] = {w.robot: list(w.latencies) for w in run.workers}
         (base / "child.json").write_text(json.dumps(extra, indent=1, default=str))
         sys.stdout.flush()
 
@@ -295,6 +378,30 @@ def set_fifo(pid: int, prio: int) -> str:
         return f"SCHED_FIFO {prio}"
     except OSError as e:
         return f"SCHED_OTHER ({e})"
+
+
+def fifo_all_threads(pid: int, prio: int) -> str:
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(prio))
+        return f"pid {pid} SCHED_FIFO {prio}"
+    except OSError as e:
+        return f"pid {pid} SCHED_OTHER ({e})"
+
+
+def pin_workers(pids: list[int]) -> str:
+    """Worker i (every thread of it) on cpu i of those this process may use."""
+    cpus = sorted(os.sched_getaffinity(0))
+    done = []
+    for i, pid in enumerate(pids):
+        cpu = cpus[i % len(cpus)]
+        try:
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                os.sched_setaffinity(int(tid), {cpu})
+            done.append(f"worker pid {pid} on cpu {cpu}")
+        except OSError as e:
+            done.append(f"worker pid {pid} not pinned ({e})")
+    return "; ".join(done)
 
 
 def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
@@ -332,6 +439,14 @@ def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
         raw["sim_scheduling"] = "SCHED_OTHER (dyad default)"
         if spec["sim_fifo"]:
             raw["sim_scheduling"] = set_fifo(m["sim_pid"], SIM_FIFO_PRIORITY)
+        raw["brain_scheduling"] = f"SCHED_OTHER nice {args.brain_nice} (dyad default)"
+        if spec["brain_fifo"]:
+            raw["brain_scheduling"] = "; ".join(
+                fifo_all_threads(r["worker_pid"], BRAIN_FIFO_PRIORITY) for r in m["robots"]
+            )
+        raw["pinning"] = "none"
+        if spec["pin"]:
+            raw["pinning"] = pin_workers([r["worker_pid"] for r in m["robots"]])
         pids = {
             "simulator": m["sim_pid"],
             **{f"worker {r['name']}": r["worker_pid"] for r in m["robots"]},
@@ -372,8 +487,20 @@ def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
     names = {int(k): v for k, v in extra["threads"].items()}
     raw["cpu"] = sampler.result(names)
     raw["ready"] = extra["ready"]
+    raw["latencies"] = extra["latencies"]
     raw["probe"] = probe.result if probe is not None else None
-    return analyse(base / "dyad", raw, args)
+    raw["settings"] = {
+        "window": args.window,
+        "iterations": args.iterations,
+        "brain_nice": args.brain_nice,
+        "producer_timeout_s": args.producer_timeout,
+        "bus_timeout_s": args.bus_timeout,
+        "backend": spec["backend"],
+        "realtime": spec["realtime"],
+    }
+    # what the figures are made of besides the run folder: `--reanalyse` reads it again
+    (base / "raw.json").write_text(json.dumps(raw, default=str))
+    return analyse(base / "dyad", raw)
 
 
 # ---- figures --------------------------------------------------------------------------------
@@ -400,7 +527,23 @@ def cpu_per_step(proc: dict | None, steps: int) -> float | None:
     return proc["share"] * proc["seconds"] / steps * 1e3
 
 
-def analyse(run: Path, raw: dict, args) -> dict:
+def dyad_rows(lg, t0: float) -> np.ndarray:
+    """Rows of the dyad's own run() of the controller (the one before moved the robots to
+    their first postures, and may run past t0: with --realtime, mlockall at its start takes
+    seconds). A run()'s first cycle has no previous start and logs period_s as exactly the
+    nominal period: the dyad's is the second such row."""
+    firsts = np.flatnonzero(lg["period_s"] == 1.0 / lg.meta["rate_hz"])
+    mask = np.zeros(len(lg), bool)
+    if len(firsts) == 2:
+        mask[firsts[1] :] = True
+    else:  # not the two runs of a dyad: take what came after t0
+        mask[lg["t"] >= t0] = True
+    if not mask.any():
+        raise RuntimeError(f"{lg.path}: no servo cycle of the dyad")
+    return mask
+
+
+def analyse(run: Path, raw: dict) -> dict:
     from brain.steplog import read_step_log
     from robotctl.control.runlog import read_run_log
 
@@ -408,41 +551,37 @@ def analyse(run: Path, raw: dict, args) -> dict:
     summary = json.loads((run / "summary.json").read_text())
     t0 = manifest["t0"]
     logs = {r: read_run_log(run / f"{r}.parquet") for r in ROBOTS}
+    rows_of = {r: dyad_rows(logs[r], t0) for r in ROBOTS}
     robots = {}
-    t_end = t0
-    for r in ROBOTS:
-        lg = logs[r]
-        sel = lg["t"] >= t0
-        t_end = max(t_end, float(lg["t"][sel][-1]) if sel.any() else t0)
-    dyad_s = t_end - t0
+    t_start = min(float(logs[r]["t"][rows_of[r]][0]) for r in ROBOTS)
+    t_end = max(float(logs[r]["t"][rows_of[r]][-1]) for r in ROBOTS)
+    dyad_s = t_end - t0  # the brains' time: step k is t0 + k / 10 s, however late the loop
     for r in ROBOTS:
         s = summary["robots"][r]
-        # Every step's figures come from the brain log; the worker's step lines (what
-        # summary.json's counts are made of) are the fallback when the log lost steps: a
-        # worker killed mid-step (its SIGTERM waits for the step; the dyad kills it after
-        # 10 s) keeps only its complete blocks of 10 steps.
+        # Latencies from the worker's step lines (as summary.json's); observations merged
+        # from the brain log, which loses its last block of 10 steps when the worker is
+        # killed mid-step (SIGTERM waits for the step, the dyad kills it after 10 s: torch).
+        lat = np.asarray(raw["latencies"][r])
         try:
             table, _ = read_step_log(run / f"{r}.brain.parquet")
-            lat = table.column("latency_s").to_numpy()
             consumed = table.column("consumed").to_numpy()
         except FileNotFoundError:
-            lat = consumed = np.zeros(0)
+            consumed = np.zeros(0)
         steps = s["brain_steps"]
-        whole = len(lat) == steps
+        whole = len(consumed) == steps
         c = s["controller"]
         lg = logs[r]
-        sel = lg["t"] >= t0
+        sel = rows_of[r]
         und = lg["buffer_state"][sel] == 2  # BufferState.UNDERRUN
         ws = s["worker_summary"] or {}
         robots[r] = {
             "brain_steps": steps,
-            "brain_log_steps": int(len(lat)),
+            "brain_log_steps": int(len(consumed)),
             "brain_rate_hz": steps / dyad_s if dyad_s > 0 else 0.0,
-            "latency_ms": ms(pcts(lat)) if whole else dict(s["latency_ms"]),
-            # from the log's steps alone when it lost some (then "at least")
+            "latency_ms": ms(pcts(lat)),
             "steps_over_100ms": int(np.sum(lat > LATE_S)),
             "merged_steps": s["merged_steps"],
-            "observations_merged": int(np.sum(np.maximum(consumed - 1, 0))),
+            "observations_merged": (int(np.sum(np.maximum(consumed - 1, 0))) if whole else None),
             "underruns": c["buffer"]["underruns"],
             "underrun_time_fraction": float(und.mean()) if len(und) else None,
             "buffer_accepted": c["buffer"]["accepted"],
@@ -462,17 +601,22 @@ def analyse(run: Path, raw: dict, args) -> dict:
         }
     # The loop-wide columns are the same in both robots' logs: read them from the first.
     lg = logs[ROBOTS[0]]
-    sel = np.flatnonzero(lg["t"] >= t0)
+    sel = np.flatnonzero(rows_of[ROBOTS[0]])
     period = lg["period_s"][sel[1:]]  # the first cycle of a run() has no previous start
     nominal = 1.0 / summary["loop"]["nominal_hz"]
     jitter = np.abs(period - nominal)
     missed_log = int(lg["missed_deadlines"][sel[-1]] - lg["missed_deadlines"][sel[0]])
-    events = [e for e in summary["loop"]["overrun_events"] if t0 <= e["start"] <= t_end]
+    events = [e for e in summary["loop"]["overrun_events"] if t_start <= e["start"] <= t_end]
     loop = {
         "scheduling": summary["loop"]["scheduling"],
         "simulator_scheduling": raw["sim_scheduling"],
+        "pinning": raw["pinning"],
+        "brain_scheduling": raw.get("brain_scheduling"),
+        # > 0: the loop's dyad run() began after t0 (the move ran long), steps skipped
+        "start_late_s": t_start - t0,
+        "skipped_brain_steps": (summary["observations"] or {}).get("skipped_steps"),
         "cycles": int(len(sel)),
-        "rate_hz": (len(sel) - 1) / dyad_s if dyad_s > 0 else 0.0,
+        "rate_hz": (len(sel) - 1) / (t_end - t_start) if t_end > t_start else 0.0,
         "missed_deadlines": int(sum(e["missed"] for e in events)),
         "missed_deadlines_runlog": missed_log,
         "overruns": len(events),
@@ -516,15 +660,7 @@ def analyse(run: Path, raw: dict, args) -> dict:
         "loop": loop,
         "cpu": raw["cpu"],
         "observations": summary["observations"],
-        "settings": {
-            "window": args.window,
-            "iterations": args.iterations,
-            "brain_nice": args.brain_nice,
-            "producer_timeout_s": args.producer_timeout,
-            "bus_timeout_s": args.bus_timeout,
-            "backend": raw["spec"]["backend"],
-            "realtime": raw["spec"]["realtime"],
-        },
+        "settings": raw["settings"],
         "probe": raw["probe"],
     }
 
@@ -546,14 +682,17 @@ def show(res: dict) -> None:
         f"\n[{res['name']}] dyad {res['duration_s']:.1f} s, outcome {res['outcome']}; load "
         f"before {fmt_load(res['load_before'])}, at the end {fmt_load(res['load_end'])}"
     )
-    print(f"  servo loop: {lp['scheduling']}; simulator: {lp['simulator_scheduling']}")
+    print(
+        f"  servo loop: {lp['scheduling']}; simulator: {lp['simulator_scheduling']}; "
+        f"brains: {lp['brain_scheduling']}; pinning: {lp['pinning']}"
+    )
     for r, d in res["robots"].items():
         lat = d["latency_ms"]
         print(
             f"  {r}: {d['brain_steps']} brain steps = {d['brain_rate_hz']:.2f} Hz; latency "
             f"median {f(lat['median'])} / p99 {f(lat['p99'])} / max {f(lat['max'])} ms, "
             f"{d['steps_over_100ms']} over 100 ms; merged steps {d['merged_steps']} "
-            f"({d['observations_merged']} observations merged); underruns {d['underruns']} "
+            f"({f(d['observations_merged'], 0)} observations merged); underruns {d['underruns']} "
             f"({100 * (d['underrun_time_fraction'] or 0):.1f} % of the time)"
         )
         rej = ", ".join(f"{k} {v}" for k, v in d["buffer_rejected"].items()) or "none"
@@ -565,8 +704,7 @@ def show(res: dict) -> None:
         if d["brain_log_steps"] != d["brain_steps"]:
             print(
                 f"    brain log has {d['brain_log_steps']} of the {d['brain_steps']} steps "
-                "(worker killed mid-step): latency from its step lines, the counts from the "
-                "log are lower bounds"
+                "(worker killed mid-step): observations merged unknown"
             )
         secs = "  ".join(
             f"{k} {f(v['median'], 2)}/{f(v['p99'], 2)}/{f(v['max'], 1)}"
@@ -577,6 +715,11 @@ def show(res: dict) -> None:
         if ev:
             more = f" (and {len(ev) - 3} before)" if len(ev) > 3 else ""
             print(f"    {len(ev)} later events, the last{more}: " + "; ".join(ev[-3:]))
+    if lp["start_late_s"] > 0.05:
+        print(
+            f"  the dyad's servo loop began {lp['start_late_s']:.2f} s after t0 (the move to the "
+            f"first postures ran long): the tap skipped {lp['skipped_brain_steps']} brain steps"
+        )
     j, per, late = lp["jitter_ms"], lp["period_ms"], lp["late_ms"]
     print(
         f"  servo loop: {lp['cycles']} cycles = {lp['rate_hz']:.2f} Hz; missed deadlines "
@@ -612,14 +755,28 @@ def show(res: dict) -> None:
             print(f"    ... {len(lp['missed_events']) - 12} more in the JSON")
     cpu = res["cpu"]
     print(f"  CPU share (of one core, over {cpu['processes']['controller']['seconds']:.0f} s):")
+    print("    (and the time each spent runnable but waiting for a CPU, same unit)")
     for n, p in cpu["processes"].items():
-        print(f"    {n:16s} pid {p['pid']:7d}  {100 * (p['share'] or 0):6.1f} %")
-    th = sorted(cpu["controller_threads"].items(), key=lambda kv: -kv[1])
-    print("    controller threads: " + ", ".join(f"{n} {100 * v:.1f} %" for n, v in th[:8]))
+        print(
+            f"    {n:16s} pid {p['pid']:7d}  {100 * (p['share'] or 0):6.1f} %  waiting "
+            f"{100 * (p['wait_share'] or 0):6.1f} %  [{p['scheduling']}]"
+        )
+    th = sorted(cpu["controller_threads"].items(), key=lambda kv: -kv[1]["share"])
+    print(
+        "    controller threads: "
+        + ", ".join(
+            f"{n} {100 * v['share']:.1f} % (waiting {100 * v['wait_share']:.1f} %)"
+            for n, v in th[:6]
+        )
+    )
     print(
         f"    machine: {cpu['machine_busy_cores']:.2f} of {cpu['cores']} cores busy, this "
         f"benchmark {cpu['ours_cores']:.2f}, others {cpu['others_cores']:.2f}"
     )
+    for o in cpu["others_top"]:
+        print(
+            f"      other: {100 * o['share']:5.1f} %  pid {o['pid']} [{o['scheduling']}] {o['cmd']}"
+        )
 
 
 def rows(res: dict) -> dict[str, float | None]:
@@ -633,6 +790,7 @@ def rows(res: dict) -> dict[str, float | None]:
         out[f"{r} steps > 100 ms"] = d["steps_over_100ms"]
         out[f"{r} merged steps"] = d["merged_steps"]
         out[f"{r} underruns"] = d["underruns"]
+        out[f"{r} underrun time %"] = 100 * (d["underrun_time_fraction"] or 0.0)
         out[f"{r} cpu ms per step"] = d["cpu_ms_per_step"]
     lp = res["loop"]
     out["loop missed deadlines"] = lp["missed_deadlines"]
@@ -641,8 +799,9 @@ def rows(res: dict) -> dict[str, float | None]:
     out["loop jitter p99 ms"] = lp["jitter_ms"]["p99"]
     out["loop jitter max ms"] = lp["jitter_ms"]["max"]
     for n, p in res["cpu"]["processes"].items():
-        if not n.startswith("stall probe"):
+        if not n.startswith("stall probe") and n != "guardian":
             out[f"cpu {n} %"] = 100 * (p["share"] or 0.0)
+            out[f"waiting {n} %"] = 100 * (p["wait_share"] or 0.0)
     out["cpu others (cores)"] = res["cpu"]["others_cores"]
     out["load 1 min at end"] = res["load_end"][0]
     return out
@@ -725,7 +884,7 @@ def main() -> int:
     ap.add_argument(
         "--runs",
         default="torch,fast",
-        help="comma-separated runs: fast|torch[+rt[+simrt]] (default torch,fast)",
+        help="comma-separated runs: fast|torch[+rt[+simrt[+brainrt]]][+pin] (default torch,fast)",
     )
     ap.add_argument("--r1", help="robot 1's checkpoint (default: train a small one)")
     ap.add_argument("--r2", help="robot 2's checkpoint (default: train a small one)")
@@ -762,7 +921,14 @@ def main() -> int:
     ap.add_argument(
         "--no-probe", dest="probe", action="store_false", help="no stall probes alongside the runs"
     )
+    ap.add_argument(
+        "--reanalyse",
+        metavar="OUT",
+        help="print the figures of an earlier invocation's folder again (and rewrite its JSON)",
+    )
     args = ap.parse_args()
+    if args.reanalyse:
+        return reanalyse(Path(args.reanalyse))
     from robotctl.defaults import ITERATIONS, WINDOW
 
     args.window = args.window or WINDOW
@@ -820,6 +986,42 @@ def main() -> int:
         report["runs"][spec["name"]] = res
         show(res)
         (out / "bench_dyad.json").write_text(json.dumps(report, indent=1, default=str))
+    finish(report, results, out)
+    return 0
+
+
+def reanalyse(out: Path) -> int:
+    path = out / "bench_dyad.json"
+    if not path.exists():
+        sys.exit(f"{path}: no such file (not a bench_dyad output folder?)")
+    report = json.loads(path.read_text())
+    results = {}
+    for name in report["runs"]:
+        raw = json.loads((out / name / "raw.json").read_text())
+        raw["probe"] = probe_from_json(raw["probe"])
+        res = analyse(out / name / "dyad", raw)
+        res["targets"] = targets(res)
+        results[name] = report["runs"][name] = res
+        show(res)
+    report["comparisons"] = {}
+    finish(report, results, out)
+    return 0
+
+
+def probe_from_json(p: dict | None) -> dict | None:
+    """A StallProbe result read back from JSON: its CPU keys are ints again."""
+    if p is None:
+        return None
+    p["cpus"] = {int(k): v for k, v in p["cpus"].items()}
+    for k in ("steal_s", "irq_s", "softirq_s"):
+        p[k] = {int(c): v for c, v in p[k].items()}
+    p["stalls"] = [tuple(x) for x in p["stalls"]]
+    return p
+
+
+def finish(report: dict, results: dict, out: Path) -> None:
+    """The comparisons, the targets, and the JSON of every figure."""
+    names = list(results)
     for name in names:
         base = baseline_of(name, names)
         if base is not None:
@@ -830,7 +1032,6 @@ def main() -> int:
         print(f"  {name:14s} " + "; ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in t.items()))
     (out / "bench_dyad.json").write_text(json.dumps(report, indent=1, default=str))
     print(f"\nall figures: {out / 'bench_dyad.json'}")
-    return 0
 
 
 if __name__ == "__main__":
