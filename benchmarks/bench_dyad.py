@@ -13,9 +13,20 @@ one invocation (`--runs`), each a backend with optional modifiers:
                  on the host's cores)
   fast+pin       each brain worker pinned to a core of its own (worker i on cpu i), the
                  rest left to the scheduler
+  fast+pinone    both brain workers pinned to the last core, the other core left to the
+                 loop, the simulator and the kernel's workers (+pin and +pinone exclude
+                 each other)
   fast+rt+simrt+brainrt  the brain workers SCHED_FIFO 10 too, below the simulator and the
-                 loop but above every SCHED_OTHER task of the machine (modifiers combine;
-                 +simrt needs +rt, +brainrt needs +simrt)
+                 loop but above every SCHED_OTHER task of the machine
+  fast+rt+helpersrt  the controller's other threads (run-log writers, worker readers)
+                 SCHED_FIFO 45: none of them can be preempted while holding the GIL the
+                 loop needs
+  fast+ag        the dyad's session (its autogroup: the kernel shares the CPUs between
+                 sessions first, nice only orders the tasks of one session) at autogroup
+                 nice -10 during the dyad, restored after
+Modifiers combine (fast+rt+simrt+brainrt+helpersrt); +simrt and +helpersrt need +rt,
++brainrt needs +simrt. Each is applied from here once the dyad's manifest appears (after
+the warm-up, before t0).
 
 Per run and robot: brain rate achieved, step latency (observation taken to trajectory
 published) median/p99/max and steps over 100 ms, merged steps (several observations
@@ -60,7 +71,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 ROBOTS = ("op2_1", "op2_2")
-MODIFIERS = ("rt", "simrt", "brainrt", "pin")
+MODIFIERS = ("rt", "simrt", "brainrt", "helpersrt", "ag", "pin", "pinone")
+HELPER_FIFO_PRIORITY = 45  # below the loop (50), above the simulator (40)
+AUTOGROUP_NICE = -10
 SIM_FIFO_PRIORITY = 40  # below the loop's 50 and the probes' 70 (bench_controller's choice)
 BRAIN_FIFO_PRIORITY = 10  # below the simulator: the brains take what the servos leave
 LATE_S = 0.1  # a brain step later than one brain period
@@ -76,9 +89,13 @@ def parse_run(spec: str) -> dict:
         raise ValueError(f"--runs: {spec!r}: backend must be fast or torch")
     bad = [m for m in mods if m not in MODIFIERS]
     if bad or len(set(mods)) != len(mods):
-        raise ValueError(f"--runs: {spec!r}: modifiers are +rt, +simrt, +brainrt, +pin, each once")
+        raise ValueError(f"--runs: {spec!r}: modifiers are {MODIFIERS}, each once")
     if "simrt" in mods and "rt" not in mods:
         raise ValueError(f"--runs: {spec!r}: +simrt needs +rt (the loop above the simulator)")
+    if "pin" in mods and "pinone" in mods:
+        raise ValueError(f"--runs: {spec!r}: +pin or +pinone, not both")
+    if "helpersrt" in mods and "rt" not in mods:
+        raise ValueError(f"--runs: {spec!r}: +helpersrt needs +rt")
     if "brainrt" in mods and "simrt" not in mods:
         raise ValueError(f"--runs: {spec!r}: +brainrt needs +simrt (brains below the servos)")
     return {
@@ -86,8 +103,10 @@ def parse_run(spec: str) -> dict:
         "backend": backend,
         "realtime": "rt" in mods,
         "sim_fifo": "simrt" in mods,
-        "pin": "pin" in mods,
+        "pin": "pin" if "pin" in mods else "pinone" if "pinone" in mods else None,
         "brain_fifo": "brainrt" in mods,
+        "helpers_fifo": "helpersrt" in mods,
+        "autogroup_nice": AUTOGROUP_NICE if "ag" in mods else None,
     }
 
 
@@ -124,9 +143,9 @@ def run_delay_s(task_dir: str) -> float:
         return 0.0
 
 
-def proc_times(pid: int) -> tuple[float, float] | None:
-    """(CPU s, runqueue wait s) of a process: utime + stime of all its threads, and the run
-    delay summed over its live threads. None when the process is gone."""
+def proc_times(pid: int) -> tuple[float, dict[int, float]] | None:
+    """(CPU s, {tid: runqueue wait s}) of a process: utime + stime of all its threads, and
+    the run delay of each live thread. None when the process is gone."""
     ticks = _stat_ticks(f"/proc/{pid}/stat")
     if ticks is None:
         return None
@@ -134,7 +153,7 @@ def proc_times(pid: int) -> tuple[float, float] | None:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
         return None
-    return ticks / HZ, sum(run_delay_s(f"/proc/{pid}/task/{t}") for t in tids)
+    return ticks / HZ, {int(t): run_delay_s(f"/proc/{pid}/task/{t}") for t in tids}
 
 
 def thread_times(pid: int) -> dict[int, tuple[float, float]]:
@@ -261,7 +280,11 @@ class CpuSampler:
         (t0, c0, w0), (t1, c1, w1) = self.first[key], self.last[key]
         if t1 <= t0:
             return None, None, 0.0
-        return (c1 - c0) / (t1 - t0), (w1 - w0) / (t1 - t0), t1 - t0
+        if isinstance(w0, dict):  # a process: the threads alive at both samples
+            wait = sum(w - w0[tid] for tid, w in w1.items() if tid in w0)
+        else:
+            wait = w1 - w0
+        return (c1 - c0) / (t1 - t0), wait / (t1 - t0), t1 - t0
 
     def result(self, thread_names: dict[int, str]) -> dict:
         procs = {}
@@ -389,12 +412,48 @@ def fifo_all_threads(pid: int, prio: int) -> str:
         return f"pid {pid} SCHED_OTHER ({e})"
 
 
-def pin_workers(pids: list[int]) -> str:
-    """Worker i (every thread of it) on cpu i of those this process may use."""
+def fifo_helper_threads(pid: int, prio: int) -> str:
+    """Every SCHED_OTHER thread of the controller process but its main (loop) thread, which
+    the loop's run() makes SCHED_FIFO 50 itself (and the bus threads inherit that)."""
+    done = []
+    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
+        try:
+            if tid != pid and os.sched_getscheduler(tid) == os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+                done.append(tid)
+        except OSError:
+            pass
+    return f"{len(done)} threads SCHED_FIFO {prio}"
+
+
+def autogroup_of(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            return f.read().strip().lstrip("/")
+    except OSError as e:
+        return f"unknown ({e.strerror})"
+
+
+def set_autogroup_nice(pid: int, nice: int) -> int | None:
+    """Set the nice of pid's autogroup (the whole session's); returns the previous one."""
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            old = int(f.read().split()[-1])
+        with open(f"/proc/{pid}/autogroup", "w") as f:
+            f.write(str(nice))
+        return old
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def pin_workers(pids: list[int], how: str) -> str:
+    """pin: worker i (every thread of it) on cpu i of those this process may use; pinone:
+    every worker on the last of them (the others left to the loop, the simulator and the
+    kernel's workers)."""
     cpus = sorted(os.sched_getaffinity(0))
     done = []
     for i, pid in enumerate(pids):
-        cpu = cpus[i % len(cpus)]
+        cpu = cpus[i % len(cpus)] if how == "pin" else cpus[-1]
         try:
             for tid in os.listdir(f"/proc/{pid}/task"):
                 os.sched_setaffinity(int(tid), {cpu})
@@ -404,8 +463,21 @@ def pin_workers(pids: list[int]) -> str:
     return "; ".join(done)
 
 
+class RunFailed(RuntimeError):
+    pass
+
+
+def dyad_error(base: Path) -> str:
+    """What the dyad child said went wrong, or where to look."""
+    time.sleep(0.5)  # its child.json is written as it ends
+    try:
+        return json.loads((base / "child.json").read_text())["error"] or "no error reported"
+    except (OSError, ValueError, KeyError):
+        return f"see {base}/dyad.log"
+
+
 def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
-    base.mkdir(parents=True)
+    base.mkdir(parents=True, exist_ok=True)
     kw = {
         "base": str(base),
         "checkpoints": ckpts,
@@ -431,11 +503,12 @@ def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
     child = mp.get_context("spawn").Process(target=dyad_child, args=(kw,), name="dyad")
     child.start()
     sampler = None
+    ag_restore = None
     try:
         # the workers' warm-up, then the move to the first postures
         m = wait_manifest(base / "dyad" / "manifest.json", child, args.ready_timeout + 120)
         if m is None:
-            raise RuntimeError(f"{spec['name']}: the dyad did not start (see {base}/dyad.log)")
+            raise RunFailed(f"{spec['name']}: the dyad did not start ({dyad_error(base)})")
         raw["sim_scheduling"] = "SCHED_OTHER (dyad default)"
         if spec["sim_fifo"]:
             raw["sim_scheduling"] = set_fifo(m["sim_pid"], SIM_FIFO_PRIORITY)
@@ -444,9 +517,16 @@ def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
             raw["brain_scheduling"] = "; ".join(
                 fifo_all_threads(r["worker_pid"], BRAIN_FIFO_PRIORITY) for r in m["robots"]
             )
+        raw["helper_scheduling"] = "SCHED_OTHER (dyad default)"
+        if spec["helpers_fifo"]:
+            raw["helper_scheduling"] = fifo_helper_threads(child.pid, HELPER_FIFO_PRIORITY)
+        raw["autogroup"] = autogroup_of(child.pid)
+        if spec["autogroup_nice"] is not None:
+            ag_restore = set_autogroup_nice(child.pid, spec["autogroup_nice"])
+            raw["autogroup"] = autogroup_of(child.pid)
         raw["pinning"] = "none"
         if spec["pin"]:
-            raw["pinning"] = pin_workers([r["worker_pid"] for r in m["robots"]])
+            raw["pinning"] = pin_workers([r["worker_pid"] for r in m["robots"]], spec["pin"])
         pids = {
             "simulator": m["sim_pid"],
             **{f"worker {r['name']}": r["worker_pid"] for r in m["robots"]},
@@ -469,6 +549,8 @@ def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
         raw["load_end"] = loadavg()
         child.join(args.duration + 120)
     finally:
+        if ag_restore is not None:
+            set_autogroup_nice(child.pid if child.is_alive() else os.getpid(), ag_restore)
         if child.is_alive():  # by PID: SIGTERM e-stops the dyad (torque off), then SIGKILL
             child.terminate()
             child.join(30)
@@ -483,7 +565,7 @@ def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
         json.loads(extra_path.read_text()) if extra_path.exists() else {"error": "no child.json"}
     )
     if extra.get("error"):
-        raise RuntimeError(f"{spec['name']}: {extra['error']} (see {base}/dyad.log)")
+        raise RunFailed(f"{spec['name']}: {extra['error']} (see {base}/dyad.log)")
     names = {int(k): v for k, v in extra["threads"].items()}
     raw["cpu"] = sampler.result(names)
     raw["ready"] = extra["ready"]
@@ -565,25 +647,39 @@ def analyse(run: Path, raw: dict) -> dict:
         try:
             table, _ = read_step_log(run / f"{r}.brain.parquet")
             consumed = table.column("consumed").to_numpy()
+            t_first_pub = (
+                float(table.column("t_published").to_numpy()[0]) if table.num_rows else None
+            )
         except FileNotFoundError:
             consumed = np.zeros(0)
+            t_first_pub = None
         steps = s["brain_steps"]
         whole = len(consumed) == steps
         c = s["controller"]
         lg = logs[r]
         sel = rows_of[r]
         und = lg["buffer_state"][sel] == 2  # BufferState.UNDERRUN
+        # underruns once the brain drives: not the one of a late start, when the move's
+        # trajectory (held to t0 + 1 s) runs out before the first intention
+        onset = np.flatnonzero(und[1:] & ~und[:-1]) + 1
+        t_sel = lg["t"][sel]
+        after = int(np.sum(t_sel[onset] > t_first_pub)) if t_first_pub is not None else None
         ws = s["worker_summary"] or {}
         robots[r] = {
             "brain_steps": steps,
             "brain_log_steps": int(len(consumed)),
             "brain_rate_hz": steps / dyad_s if dyad_s > 0 else 0.0,
+            # from the loop's start: what the brains did once observations came
+            "brain_rate_from_loop_start_hz": (
+                steps / (t_end - t_start) if t_end > t_start else 0.0
+            ),
             "latency_ms": ms(pcts(lat)),
             "steps_over_100ms": int(np.sum(lat > LATE_S)),
             "merged_steps": s["merged_steps"],
             "observations_merged": (int(np.sum(np.maximum(consumed - 1, 0))) if whole else None),
             "underruns": c["buffer"]["underruns"],
             "underrun_time_fraction": float(und.mean()) if len(und) else None,
+            "underruns_after_first_step": after,
             "buffer_accepted": c["buffer"]["accepted"],
             "buffer_rejected": c["buffer"]["rejected"],
             "stale_observations": ws.get("stale"),
@@ -612,6 +708,8 @@ def analyse(run: Path, raw: dict) -> dict:
         "simulator_scheduling": raw["sim_scheduling"],
         "pinning": raw["pinning"],
         "brain_scheduling": raw.get("brain_scheduling"),
+        "helper_scheduling": raw.get("helper_scheduling"),
+        "autogroup": raw.get("autogroup"),
         # > 0: the loop's dyad run() began after t0 (the move ran long), steps skipped
         "start_late_s": t_start - t0,
         "skipped_brain_steps": (summary["observations"] or {}).get("skipped_steps"),
@@ -684,16 +782,19 @@ def show(res: dict) -> None:
     )
     print(
         f"  servo loop: {lp['scheduling']}; simulator: {lp['simulator_scheduling']}; "
-        f"brains: {lp['brain_scheduling']}; pinning: {lp['pinning']}"
+        f"brains: {lp['brain_scheduling']}; controller's other threads: "
+        f"{lp['helper_scheduling']}; session: {lp['autogroup']}; pinning: {lp['pinning']}"
     )
     for r, d in res["robots"].items():
         lat = d["latency_ms"]
         print(
-            f"  {r}: {d['brain_steps']} brain steps = {d['brain_rate_hz']:.2f} Hz; latency "
+            f"  {r}: {d['brain_steps']} brain steps = {d['brain_rate_hz']:.2f} Hz "
+            f"({d['brain_rate_from_loop_start_hz']:.2f} Hz from the loop's start); latency "
             f"median {f(lat['median'])} / p99 {f(lat['p99'])} / max {f(lat['max'])} ms, "
             f"{d['steps_over_100ms']} over 100 ms; merged steps {d['merged_steps']} "
             f"({f(d['observations_merged'], 0)} observations merged); underruns {d['underruns']} "
-            f"({100 * (d['underrun_time_fraction'] or 0):.1f} % of the time)"
+            f"({100 * (d['underrun_time_fraction'] or 0):.1f} % of the time; "
+            f"{f(d['underruns_after_first_step'], 0)} after the first brain step)"
         )
         rej = ", ".join(f"{k} {v}" for k, v in d["buffer_rejected"].items()) or "none"
         print(
@@ -784,12 +885,14 @@ def rows(res: dict) -> dict[str, float | None]:
     out = {}
     for r, d in res["robots"].items():
         out[f"{r} brain rate Hz"] = d["brain_rate_hz"]
+        out[f"{r} rate from loop start Hz"] = d["brain_rate_from_loop_start_hz"]
         out[f"{r} latency median ms"] = d["latency_ms"]["median"]
         out[f"{r} latency p99 ms"] = d["latency_ms"]["p99"]
         out[f"{r} latency max ms"] = d["latency_ms"]["max"]
         out[f"{r} steps > 100 ms"] = d["steps_over_100ms"]
         out[f"{r} merged steps"] = d["merged_steps"]
         out[f"{r} underruns"] = d["underruns"]
+        out[f"{r} underruns after step 1"] = d["underruns_after_first_step"]
         out[f"{r} underrun time %"] = 100 * (d["underrun_time_fraction"] or 0.0)
         out[f"{r} cpu ms per step"] = d["cpu_ms_per_step"]
     lp = res["loop"]
@@ -831,6 +934,9 @@ def targets(res: dict) -> dict:
         "brains hold 10 Hz": all(d["brain_rate_hz"] >= 9.95 for d in rb),
         "brain p99 latency < 100 ms": all((d["latency_ms"]["p99"] or 1e9) < 100 for d in rb),
         "zero underruns": all(d["underruns"] == 0 for d in rb),
+        # the same two without the dyad's late start (see start_late_s)
+        "10 Hz from the loop's start": all(d["brain_rate_from_loop_start_hz"] >= 9.95 for d in rb),
+        "no underrun after the first step": all(d["underruns_after_first_step"] == 0 for d in rb),
         "servo p99 jitter <= 1 ms": (lp["jitter_ms"]["p99"] or 1e9) <= 1.0,
     }
 
@@ -884,7 +990,7 @@ def main() -> int:
     ap.add_argument(
         "--runs",
         default="torch,fast",
-        help="comma-separated runs: fast|torch[+rt[+simrt[+brainrt]]][+pin] (default torch,fast)",
+        help="comma-separated runs: fast|torch[+modifier...] (default torch,fast; see the top)",
     )
     ap.add_argument("--r1", help="robot 1's checkpoint (default: train a small one)")
     ap.add_argument("--r2", help="robot 2's checkpoint (default: train a small one)")
@@ -980,7 +1086,19 @@ def main() -> int:
             print(f"  {line}")
     results = {}
     for spec in specs:
-        res = one_run(spec, args, ckpts, out / spec["name"])
+        res = None
+        for attempt in range(2):
+            base = out / spec["name"] / f"attempt-{attempt + 1}" if attempt else out / spec["name"]
+            try:
+                res = one_run(spec, args, ckpts, base)
+                break
+            except RunFailed as e:
+                # e.g. a damaged status packet while the controller pings the servos: the
+                # simulator starved at start-up on this shared machine. Said, and tried again.
+                print(f"  {e}" + ("; trying once more" if attempt == 0 else "; giving up"))
+                report.setdefault("failures", []).append(str(e))
+        if res is None:
+            continue
         res["targets"] = targets(res)
         results[spec["name"]] = res
         report["runs"][spec["name"]] = res
@@ -996,10 +1114,11 @@ def reanalyse(out: Path) -> int:
         sys.exit(f"{path}: no such file (not a bench_dyad output folder?)")
     report = json.loads(path.read_text())
     results = {}
-    for name in report["runs"]:
-        raw = json.loads((out / name / "raw.json").read_text())
+    for name, prev in report["runs"].items():
+        base = Path(prev["run_folder"]).parent  # out/<name>, or its attempt-2 after a failure
+        raw = json.loads((base / "raw.json").read_text())
         raw["probe"] = probe_from_json(raw["probe"])
-        res = analyse(out / name / "dyad", raw)
+        res = analyse(base / "dyad", raw)
         res["targets"] = targets(res)
         results[name] = report["runs"][name] = res
         show(res)
