@@ -28,28 +28,39 @@ Modifiers combine (fast+rt+simrt+brainrt+helpersrt); +simrt and +helpersrt need 
 +brainrt needs +simrt. Each is applied from here once the dyad's manifest appears (after
 the warm-up, before t0).
 
-Per run and robot: brain rate achieved, step latency (observation taken to trajectory
+Per run and robot: brain rate achieved (over the dyad from t0, and from the servo loop's
+start, which may be late: see below), step latency (observation taken to trajectory
 published) median/p99/max and steps over 100 ms, merged steps (several observations
-consumed at once) and observations merged, buffer underruns and the time spent in them.
-Servo loop over the dyad (from the controller's run log, period_s / late_s per cycle; the
-loop statistics of summary.json cover the move to the first postures too): missed
+consumed at once) and observations merged, buffer underruns (all, and those after the
+brain's first step) and the time spent in them, the worker's CPU time per step. Servo loop
+over the dyad's own run() of the controller (its run log: period_s / late_s per cycle; the
+loop statistics of summary.json also cover the move to the first postures): missed
 deadlines, p99/max period jitter, cycle and section times; each overrun that missed
 deadlines against the stall probe (stall_probe.py: a missed deadline inside a machine stall
-is the machine's). CPU share of every process (simulator server, each brain worker, the
-controller process and its threads, its torque guardian, the probes) from /proc/PID/stat
-utime+stime over the dyad, the machine's busy time and what others used of it, and the load
-average. Then a table of each run's figures against its baseline (fast: torch; X+mod: X) with
-their ratio; every figure goes to <out>/bench_dyad.json, each run's dyad folder beside it.
+is the machine's; note that the probes are SCHED_FIFO too, so RT throttling of a CPU
+saturated by SCHED_FIFO work also shows as a "stall"). Per process (simulator server, each
+brain worker, the controller process and each of its threads, its torque guardian, the
+probes): CPU share from /proc/PID/stat utime+stime over the dyad, time spent runnable but
+waiting for a CPU (/proc/.../schedstat), scheduling policy, nice and autogroup; the kernel's
+worker threads' wait (they carry the pty's bytes); the machine's busy time, what others
+used of it and the top other processes; the load average before and after. Then a table of
+each run's figures against its baseline (fast: torch; X+mod: X) with their ratio, and
+issue 11's targets met or not; every figure goes to <out>/bench_dyad.json, each run's dyad
+folder (manifest, run logs, brain logs, summary.json) and raw.json beside it
+(`--reanalyse OUT` prints them again).
 
     python benchmarks/bench_dyad.py --r1 r1.pt --r2 r2.pt             # torch vs fast, 120 s each
     python benchmarks/bench_dyad.py --r1 r1.pt --r2 r2.pt --duration 30 --runs fast,fast+rt
+    python benchmarks/bench_dyad.py --r1 r1.pt --r2 r2.pt --duration 30 \
+        --runs fast+rt+simrt,fast+rt+simrt+brainrt,fast+rt+simrt+ag
     python benchmarks/bench_dyad.py                # trains two small checkpoints first (say so)
 
 Differences from `robotctl dyad`, for the figures' sake (each printed with the results): the
 producer watchdog is off by default (`--producer-timeout`) so that a brain that does not keep
 up shows as a low rate and underruns instead of ending its robot's run after 2 s, and the
 bus watchdog is 1 s (`--bus-timeout`) so that a simulator stall on this shared machine shows
-as late cycles, as in bench_controller.
+as late cycles, as in bench_controller; the workers' warm-up may take `--ready-timeout`
+(torch's four warm-up steps take minutes here).
 """
 
 from __future__ import annotations
@@ -181,6 +192,22 @@ def all_ticks() -> dict[int, int]:
     return out
 
 
+def kworker_delays() -> dict[int, float]:
+    """Run delay of each kernel worker thread (kworker/*): they move the bytes of a pty (and
+    of a USB serial adapter) from writer to reader, as SCHED_OTHER tasks."""
+    out = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/comm") as f:
+                    if not f.read().startswith("kworker"):
+                        continue
+            except OSError:
+                continue
+            out[int(d)] = run_delay_s(f"/proc/{d}")
+    return out
+
+
 def sched_info(pid: int) -> str:
     """Policy, nice and autogroup of a process: with autogroups (a kernel default) the
     scheduler first shares the CPUs fairly between sessions, and nice only orders the tasks
@@ -248,6 +275,7 @@ class CpuSampler:
         self.last: dict = {}
         self.machine: list[tuple[float, int, int]] = []
         self.everyone: list[tuple[float, dict[int, int]]] = []
+        self.kworkers: list[tuple[float, dict[int, float]]] = []
 
     def _keep(self, key, now: float, v) -> None:
         self.first.setdefault(key, (now, *v))
@@ -264,6 +292,8 @@ class CpuSampler:
         self.machine.append((now, *machine_ticks()))
         self.everyone.append((now, all_ticks()))
         del self.everyone[1:-1]  # the first and the newest
+        self.kworkers.append((now, kworker_delays()))
+        del self.kworkers[1:-1]
 
     def others(self, n: int = 5) -> list[dict]:
         """The n processes not ours that used the most CPU between first and last sample."""
@@ -275,6 +305,13 @@ class CpuSampler:
              "scheduling": sched_info(p)}
             for d, p in used if d > 0 and tb > ta
         ]  # fmt: skip
+
+    def kworker_wait(self) -> float | None:
+        """Time the kernel's worker threads spent runnable but waiting, per wall second."""
+        (ta, a), (tb, b) = self.kworkers[0], self.kworkers[-1]
+        if tb <= ta:
+            return None
+        return sum(w - a[p] for p, w in b.items() if p in a) / (tb - ta)
 
     def _shares(self, key) -> tuple[float | None, float | None, float]:
         (t0, c0, w0), (t1, c1, w1) = self.first[key], self.last[key]
@@ -313,6 +350,7 @@ class CpuSampler:
             "ours_cores": ours,
             "others_cores": busy - ours if busy is not None else None,
             "others_top": self.others(),
+            "kworker_wait_share": self.kworker_wait(),
             "cores": os.cpu_count(),
         }
 
@@ -874,6 +912,11 @@ def show(res: dict) -> None:
         f"    machine: {cpu['machine_busy_cores']:.2f} of {cpu['cores']} cores busy, this "
         f"benchmark {cpu['ours_cores']:.2f}, others {cpu['others_cores']:.2f}"
     )
+    if cpu.get("kworker_wait_share") is not None:
+        print(
+            f"    kernel workers (kworker/*: the pty's bytes) waiting for a CPU "
+            f"{100 * cpu['kworker_wait_share']:.1f} %"
+        )
     for o in cpu["others_top"]:
         print(
             f"      other: {100 * o['share']:5.1f} %  pid {o['pid']} [{o['scheduling']}] {o['cmd']}"
@@ -906,6 +949,7 @@ def rows(res: dict) -> dict[str, float | None]:
             out[f"cpu {n} %"] = 100 * (p["share"] or 0.0)
             out[f"waiting {n} %"] = 100 * (p["wait_share"] or 0.0)
     out["cpu others (cores)"] = res["cpu"]["others_cores"]
+    out["waiting kworkers %"] = 100 * (res["cpu"].get("kworker_wait_share") or 0.0)
     out["load 1 min at end"] = res["load_end"][0]
     return out
 
