@@ -1029,12 +1029,16 @@ def train_checkpoints(out: Path, epochs: int) -> list[str]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0],
+        epilog="runs:\n" + __doc__[__doc__.index("  torch ") : __doc__.index("Per run and robot")],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--duration", type=float, default=120.0, help="s of dyad per run (120)")
     ap.add_argument(
         "--runs",
         default="torch,fast",
-        help="comma-separated runs: fast|torch[+modifier...] (default torch,fast; see the top)",
+        help="comma-separated runs: fast|torch[+modifier...] (default torch,fast; see below)",
     )
     ap.add_argument("--r1", help="robot 1's checkpoint (default: train a small one)")
     ap.add_argument("--r2", help="robot 2's checkpoint (default: train a small one)")
