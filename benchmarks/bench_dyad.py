@@ -569,6 +569,7 @@ def one_run(spec: dict, args, ckpts: list[str], base: Path) -> dict:
             "simulator": m["sim_pid"],
             **{f"worker {r['name']}": r["worker_pid"] for r in m["robots"]},
             "controller": child.pid,
+            "this benchmark": os.getpid(),  # the sampler itself
         }
         for c in children_of(child.pid):  # the torque guardian
             if c not in pids.values() and "guardian" in cmdline(c):
@@ -753,9 +754,12 @@ def analyse(run: Path, raw: dict) -> dict:
         "skipped_brain_steps": (summary["observations"] or {}).get("skipped_steps"),
         "cycles": int(len(sel)),
         "rate_hz": (len(sel) - 1) / (t_end - t_start) if t_end > t_start else 0.0,
-        "missed_deadlines": int(sum(e["missed"] for e in events)),
-        "missed_deadlines_runlog": missed_log,
-        "overruns": len(events),
+        # from the run log's counters: the summary keeps only the newest 1000 overruns
+        "missed_deadlines": missed_log,
+        "overruns": int(np.sum(lg["overrun"][sel[1:]])),  # a row flags its previous cycle
+        # the overruns kept one by one (for the stall attribution) and their misses
+        "overrun_events_kept": len(events),
+        "missed_in_events_kept": int(sum(e["missed"] for e in events)),
         "jitter_ms": ms(pcts(jitter)),
         "period_ms": ms(pcts(period)),
         "late_ms": ms(pcts(lg["late_s"][sel])),
@@ -862,8 +866,8 @@ def show(res: dict) -> None:
     j, per, late = lp["jitter_ms"], lp["period_ms"], lp["late_ms"]
     print(
         f"  servo loop: {lp['cycles']} cycles = {lp['rate_hz']:.2f} Hz; missed deadlines "
-        f"{lp['missed_deadlines']} in {lp['overruns']} overruns (run log: "
-        f"{lp['missed_deadlines_runlog']}); period jitter p99 {f(j['p99'], 3)} / max "
+        f"{lp['missed_deadlines']} in {lp['overruns']} overruns; period jitter p99 "
+        f"{f(j['p99'], 3)} / max "
         f"{f(j['max'], 1)} ms; period p99 {f(per['p99'], 2)} ms; start late p99 "
         f"{f(late['p99'], 3)} ms"
     )
@@ -879,6 +883,12 @@ def show(res: dict) -> None:
             f"  machine stalls during the dyad (probe): {ps['>2ms']} > 2 ms, {ps['>8ms']} > 8 ms,"
             f" max {ps['max_ms']:.1f} ms; missed deadlines inside machine stalls "
             f"{lp['missed_in_stalls']}, outside {lp['missed_outside_stalls']}"
+            + (
+                f" (of the {lp['missed_in_events_kept']} in the last {lp['overrun_events_kept']}"
+                " overruns, those the controller keeps one by one)"
+                if lp["missed_in_events_kept"] != lp["missed_deadlines"]
+                else ""
+            )
         )
         for line in stall_table(res["probe"]):
             print(f"    {line}")
