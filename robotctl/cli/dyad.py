@@ -303,7 +303,7 @@ class DyadRun:
             ctrl.estop.install_signal_handlers()
             early.restore()
             ctrl.start()
-            seq = _Sequencer(self, ctrl, duration, ports)
+            seq = _Sequencer(self, ctrl, duration, ports, sim.pid if sim is not None else None)
             with _DyadStatus(self, ctrl, status):
                 ctrl.run(until=seq.done, on_cycle=seq)
             final_states = {r.name: r.state for r in ctrl.robots}
@@ -336,7 +336,7 @@ class DyadRun:
         atomic_write_text(self.out / "summary.json", json.dumps(summary, indent=2, default=str))
         return summary
 
-    def _write_manifest(self, t0: float, ports) -> None:
+    def _write_manifest(self, t0: float, ports, sim_pid: int | None) -> None:
         m = {
             "format": "robotctl-dyad/1",
             "t0": t0,
@@ -364,6 +364,7 @@ class DyadRun:
                 )  # fmt: skip
             ],
             "sim": self.sim_enabled,
+            "sim_pid": sim_pid,  # the simulator server (None: real buses)
         }
         atomic_write_text(self.out / "manifest.json", json.dumps(m, indent=2))
 
@@ -428,8 +429,9 @@ class _Sequencer:
     workers t0; from t0 on it is the observation tap. The slew and start-speed clamps of
     the controller apply to the move as to everything else."""
 
-    def __init__(self, run: DyadRun, ctrl, duration: float, ports):
+    def __init__(self, run: DyadRun, ctrl, duration: float, ports, sim_pid: int | None):
         self.run, self.ctrl, self.duration, self.ports = run, ctrl, duration, ports
+        self.sim_pid = sim_pid
         self.t0: float | None = None
         self.tap = None
         self._writer: threading.Thread | None = None
@@ -477,7 +479,9 @@ class _Sequencer:
         run._event(f"moving to the first postures over {dur:.1f} s")
         run._event(f"dyad starts at t0 = {t0:.3f} (time.monotonic)")
         # file I/O off the loop thread
-        self._writer = threading.Thread(target=run._write_manifest, args=(t0, self.ports))
+        self._writer = threading.Thread(
+            target=run._write_manifest, args=(t0, self.ports, self.sim_pid)
+        )
         self._writer.start()
 
 
