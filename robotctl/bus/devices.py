@@ -52,11 +52,20 @@ def set_power(link: DxlLink, cid: int, on: bool) -> None:
     link.write(cid, CM730.DYNAMIXEL_POWER.address, bytes([int(on)]), confirm=srl == 2)
     if on:
         time.sleep(POWER_ON_DELAY_S)
+        wait_until_answering(link, cid, within_s=FIRST_CONTACT_S)
     if read_power(link, cid) != on:
         raise BusError(
             f"sub-controller ID {cid} on {link.port_name}: Dynamixel power register 24 did not "
             f"switch {'on' if on else 'off'}"
         )
+
+
+# How long the first contact with a bus keeps pinging before the robot is declared absent. A
+# sub-controller just switched on is still booting, and the first bytes through a port just
+# opened can be held up: on the simulator's pseudo-terminal the kernel's tty worker has held
+# them 27-352 ms on a loaded machine (docs/hil_sim.md). An absent robot costs this much
+# longer to report; a robot that is there is never refused for answering late once.
+FIRST_CONTACT_S = 1.0
 
 
 def wait_until_answering(link: DxlLink, dxl_id: int, within_s: float = 3 * POWER_ON_DELAY_S):

@@ -37,6 +37,7 @@ import numpy as np
 
 from robotctl.bus.codec import STATE_ADDRESS, STATE_LENGTH, JointCodec
 from robotctl.bus.devices import (
+    FIRST_CONTACT_S,
     check_sub_controller,
     power_on_if_off,
     read_power,
@@ -144,6 +145,10 @@ class Op2Bus:
             )
             link.open()
             try:
+                # the first contact: keep asking for a moment before calling the robot absent
+                wait_until_answering(
+                    link, cid if cid is not None else self._ids[0], within_s=FIRST_CONTACT_S
+                )
                 if cid is not None and not power_on:
                     check_sub_controller(link, cid)
                     if not read_power(link, cid):
