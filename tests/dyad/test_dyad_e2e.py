@@ -99,8 +99,9 @@ def test_brain_and_servo_logs_are_consistent(normal_run):
         # every brain step reported is logged, once, in order
         assert len(steps) == r["brain_steps"] and np.all(np.diff(steps) > 0)
         assert steps[-1] >= DURATION * BRAIN_HZ - 10, steps[-1]
-        consumed = col(b, "consumed")
-        assert int(np.sum(consumed > 1)) == r["merged_steps"]
+        consumed, observed = col(b, "consumed"), col(b, "observed")
+        assert int(np.sum(observed > 1)) == r["merged_steps"]
+        assert int(np.sum(consumed > observed)) == r["gap_steps"]
         assert consumed.sum() == steps[-1] + 1  # every step entered the window once
         span = (steps[-1] - steps[0]) / BRAIN_HZ
         assert r["brain_rate_hz"] == pytest.approx((len(steps) - 1) / span, rel=1e-9)
@@ -213,11 +214,14 @@ def test_kill9_of_one_worker_holds_then_torques_off_only_its_robot(
             proc.wait(10)
     log = output(tmp_path)
     assert "Traceback" not in log, log[-3000:]
-    assert proc.returncode == 0, log[-3000:]  # the run reached its end; the summary tells
+    # the run reached its end, but not with both robots driven: exit 1, and the outcome says so
+    assert proc.returncode == 1, log[-3000:]
     assert not any(any(torque_on(sim, r)) for r in ROBOTS)  # both off at the end
     d = load(out)
     s = d["summary"]
+    assert s["outcome"] == "robot torque-off before the end: op2_2"
     dead, alive = s["robots"]["op2_2"], s["robots"]["op2_1"]
+    assert dead["final_state"] == "TORQUE_OFF" and alive["final_state"] == "TRACKING"
     assert dead["worker_died"] and dead["worker_exit"] == -signal.SIGKILL
     assert "worker died" in log
     assert not alive["worker_died"] and alive["worker_exit"] == 0
@@ -261,15 +265,20 @@ def test_a_brain_slower_than_real_time_merges_and_the_loop_keeps_its_rate(
     out = tmp_path / "run"
     p = run_dyad(dyad_checkpoints, out, "--sim", "--duration", str(DURATION),
                  "--iterations", "6000")  # fmt: skip
-    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     d = load(out)
     s = d["summary"]
     t0 = d["manifest"]["t0"]
+    # a brain this slow may publish too late for the producer watchdog: then the outcome
+    # names its robot and the exit code is 1 (a run otherwise completes, exit 0)
+    off = [n for n in ROBOTS if s["robots"][n]["final_state"] == "TORQUE_OFF"]
+    want = f"robot torque-off before the end: {', '.join(off)}" if off else "completed"
+    assert s["outcome"] == want
+    assert p.returncode == (1 if off else 0), p.stdout[-3000:] + p.stderr[-3000:]
     for name in ROBOTS:
         r, b, servo = s["robots"][name], d[name]["brain"], d[name]["servo"]
-        consumed = col(b, "consumed")
-        assert r["merged_steps"] > 0 and r["merged_steps"] == int(np.sum(consumed > 1))
+        consumed, observed = col(b, "consumed"), col(b, "observed")
+        assert r["merged_steps"] > 0 and r["merged_steps"] == int(np.sum(observed > 1))
         assert r["worker_summary"]["merged_steps"] == r["merged_steps"]
         # merged, not lost: every brain step up to the last consumed entered the window once
         assert consumed.sum() == col(b, "step")[-1] + 1
@@ -313,11 +322,13 @@ def test_both_workers_killed_ends_the_run_early_as_torque_off(dyad_checkpoints, 
             proc.wait(10)
     log = output(tmp_path)
     assert proc.returncode == 1, log[-3000:]
-    assert "Traceback" not in log and "dyad: torque-off" in log
+    outcome = "robot torque-off before the end: op2_1, op2_2"
+    assert "Traceback" not in log and f"dyad: {outcome}" in log
     d = load(out)
-    assert d["summary"]["outcome"] == "torque-off"
+    assert d["summary"]["outcome"] == outcome
     for name in ROBOTS:
         assert d["summary"]["robots"][name]["worker_died"]
+        assert d["summary"]["robots"][name]["final_state"] == "TORQUE_OFF"
         servo = d[name]["servo"]
         off = [e for e in servo.events if e.kind.turns_torque_off]
         assert [(e.kind, e.shutoff) for e in off] == [
