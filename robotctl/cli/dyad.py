@@ -300,8 +300,10 @@ class DyadRun:
                 safety=self.safety or SafetySettings(),
             )  # fmt: skip
             ctrl = Controller(list(zip(self.configs, ports, strict=True)), settings, self.out)
-            ctrl.estop.install_signal_handlers()
+            # in this order: restoring after installing put SIGTERM's default action back
+            # over the e-stop (a SIGTERM then killed the dyad, torque off by the guardian)
             early.restore()
+            ctrl.estop.install_signal_handlers()
             ctrl.start()
             seq = _Sequencer(self, ctrl, duration, ports, sim.pid if sim is not None else None)
             with _DyadStatus(self, ctrl, status):
