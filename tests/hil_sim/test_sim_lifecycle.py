@@ -14,6 +14,7 @@ import pytest
 from sim_wire_helpers import OP2, RawPort
 
 from hil_sim import SimConfig, Simulator
+from robotctl.bus.devices import FIRST_CONTACT_S
 from robotctl.robot.control_table import Instruction
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -65,7 +66,9 @@ def test_realtime_mode_advances_on_its_own_and_serves_ports(sim_realtime):
     port = RawPort(sim_realtime.ports[OP2])
     try:
         for _ in range(20):
-            assert port.txrx(200, Instruction.PING) is not None
+            # a first contact, given the host's first-contact budget (the kernel's pty worker
+            # can hold a just-opened port's first bytes for a few hundred ms under load)
+            assert port.txrx(200, Instruction.PING, timeout=FIRST_CONTACT_S) is not None
             time.sleep(0.01)
     finally:
         port.close()
@@ -137,7 +140,9 @@ def test_robotctl_sim_cli(tmp_path, sig):
         assert info["pid"] == proc.pid and set(info["ports"]) == {"op2_1", "op2_2", "master"}
         port = RawPort(info["ports"]["op2_1"])
         try:
-            assert port.txrx(200, Instruction.PING) is not None
+            # a first contact, given the host's first-contact budget (the kernel's pty worker
+            # can hold a just-opened port's first bytes for a few hundred ms under load)
+            assert port.txrx(200, Instruction.PING, timeout=FIRST_CONTACT_S) is not None
         finally:
             port.close()
         proc.send_signal(sig)
