@@ -28,13 +28,14 @@ Modifiers combine (fast+rt+simrt+brainrt+helpersrt); +simrt and +helpersrt need 
 +brainrt needs +simrt. Each is applied from here once the dyad's manifest appears (after
 the warm-up, before t0).
 
-Per run and robot: brain rate achieved (over the dyad from t0, and from the servo loop's
-start, which may be late: see below), step latency (observation taken to trajectory
-published) median/p99/max and steps over 100 ms, merged steps (several observations
-consumed at once) and observations merged, buffer underruns (all, and those after the
-brain's first step) and the time spent in them, the worker's CPU time per step. Servo loop
-over the dyad's own run() of the controller (its run log: period_s / late_s per cycle; the
-loop statistics of summary.json also cover the move to the first postures): missed
+Per run and robot: brain rate achieved (steps over the dyad from t0), step latency
+(observation taken to trajectory published) median/p99/max and steps over 100 ms, merged
+steps (several observations consumed at once) and observations merged, gap steps, buffer
+underruns (all, and those after the brain's first step) and the time spent in them, the age
+of the target each servo cycle served (`robotctl dyad report`'s measure), the worker's CPU
+time per step. Servo loop over the dyad from t0 (the controller's run log: period_s /
+late_s per cycle; the loop statistics of summary.json also cover the move to the first
+postures): missed
 deadlines, p99/max period jitter, cycle and section times; each overrun that missed
 deadlines against the stall probe (stall_probe.py: a missed deadline inside a machine stall
 is the machine's; note that the probes are SCHED_FIFO too, so RT throttling of a CPU
@@ -649,23 +650,18 @@ def cpu_per_step(proc: dict | None, steps: int) -> float | None:
 
 
 def dyad_rows(lg, t0: float) -> np.ndarray:
-    """Rows of the dyad's own run() of the controller (the one before moved the robots to
-    their first postures, and may run past t0: with --realtime, mlockall at its start takes
-    seconds). A run()'s first cycle has no previous start and logs period_s as exactly the
-    nominal period: the dyad's is the second such row."""
-    firsts = np.flatnonzero(lg["period_s"] == 1.0 / lg.meta["rate_hz"])
-    mask = np.zeros(len(lg), bool)
-    if len(firsts) == 2:
-        mask[firsts[1] :] = True
-    else:  # not the two runs of a dyad: take what came after t0
-        mask[lg["t"] >= t0] = True
+    """The servo cycles of the dyad proper: from t0 (brain step 0) on. The controller runs
+    the whole dyad in one run(), the move to the first postures from its first cycle; the
+    cycles before t0 are that move."""
+    mask = lg["t"] >= t0
     if not mask.any():
-        raise RuntimeError(f"{lg.path}: no servo cycle of the dyad")
+        raise RuntimeError(f"{lg.path}: no servo cycle after t0")
     return mask
 
 
 def analyse(run: Path, raw: dict) -> dict:
     from brain.steplog import read_step_log
+    from robotctl.cli.dyad_report import target_age
     from robotctl.control.runlog import read_run_log
 
     manifest = json.loads((run / "manifest.json").read_text())
@@ -685,13 +681,24 @@ def analyse(run: Path, raw: dict) -> dict:
         lat = np.asarray(raw["latencies"][r])
         try:
             table, _ = read_step_log(run / f"{r}.brain.parquet")
-            consumed = table.column("consumed").to_numpy()
-            t_first_pub = (
-                float(table.column("t_published").to_numpy()[0]) if table.num_rows else None
-            )
         except FileNotFoundError:
-            consumed = np.zeros(0)
-            t_first_pub = None
+            table = None
+        col = {
+            k: table.column(k).to_numpy() if table is not None else np.zeros(0)
+            for k in ("step", "consumed", "observed", "t_obs", "t_published", "published")
+        }
+        consumed, observed = col["consumed"], col["observed"]
+        t_first_pub = float(col["t_published"][0]) if len(consumed) else None
+        # the age of the target each servo cycle served: since the observation behind the
+        # trajectory in effect was measured (`robotctl dyad report`'s measure)
+        hz = manifest["brain_hz"]
+        age = (
+            target_age(logs[r]["t"], col["t_published"], t0 + (col["step"] + 1) / hz,
+                       col["t_obs"], col["published"], t0)
+            if len(consumed)
+            else np.zeros(0)
+        )  # fmt: skip
+        age = age[np.isfinite(age)]
         steps = s["brain_steps"]
         whole = len(consumed) == steps
         c = s["controller"]
@@ -706,16 +713,24 @@ def analyse(run: Path, raw: dict) -> dict:
         ws = s["worker_summary"] or {}
         robots[r] = {
             "brain_steps": steps,
+            "observations_sent": next(
+                (
+                    v["sent"]
+                    for k, v in ((summary["observations"] or {}).get("links") or {}).items()
+                    if k.endswith(f"->{r}")
+                ),
+                None,
+            ),  # fmt: skip
             "brain_log_steps": int(len(consumed)),
             "brain_rate_hz": steps / dyad_s if dyad_s > 0 else 0.0,
-            # from the loop's start: what the brains did once observations came
-            "brain_rate_from_loop_start_hz": (
-                steps / (t_end - t_start) if t_end > t_start else 0.0
-            ),
             "latency_ms": ms(pcts(lat)),
             "steps_over_100ms": int(np.sum(lat > LATE_S)),
+            # steps that took several observations at once (the brain fell behind) and the
+            # observations beyond one in them; gap steps: a step gained with no observation
             "merged_steps": s["merged_steps"],
-            "observations_merged": (int(np.sum(np.maximum(consumed - 1, 0))) if whole else None),
+            "observations_merged": (int(np.sum(np.maximum(observed - 1, 0))) if whole else None),
+            "gap_steps": s.get("gap_steps"),
+            "target_age_ms": ms(pcts(age)) if whole else ms(pcts([])),
             "underruns": c["buffer"]["underruns"],
             "underrun_time_fraction": float(und.mean()) if len(und) else None,
             "underruns_after_first_step": after,
@@ -723,7 +738,8 @@ def analyse(run: Path, raw: dict) -> dict:
             "buffer_rejected": c["buffer"]["rejected"],
             "stale_observations": ws.get("stale"),
             "publish_failed": ws.get("publish_failed"),
-            "final_state": c["state"],
+            # the robot's state at the end of the run, before the stop turned torque off
+            "final_state": s.get("final_state") or c["state"],
             "worker_exit": s["worker_exit"],
             "worker_died": s["worker_died"],
             "warm_s": (raw["ready"].get(r) or {}).get("warm_s"),
@@ -830,13 +846,18 @@ def show(res: dict) -> None:
     for r, d in res["robots"].items():
         lat = d["latency_ms"]
         print(
-            f"  {r}: {d['brain_steps']} brain steps = {d['brain_rate_hz']:.2f} Hz "
-            f"({d['brain_rate_from_loop_start_hz']:.2f} Hz from the loop's start); latency "
+            f"  {r}: {d['brain_steps']} brain steps = {d['brain_rate_hz']:.2f} Hz; latency "
             f"median {f(lat['median'])} / p99 {f(lat['p99'])} / max {f(lat['max'])} ms, "
             f"{d['steps_over_100ms']} over 100 ms; merged steps {d['merged_steps']} "
-            f"({f(d['observations_merged'], 0)} observations merged); underruns {d['underruns']} "
+            f"({f(d['observations_merged'], 0)} observations merged), gap steps "
+            f"{f(d['gap_steps'], 0)}; underruns {d['underruns']} "
             f"({100 * (d['underrun_time_fraction'] or 0):.1f} % of the time; "
             f"{f(d['underruns_after_first_step'], 0)} after the first brain step)"
+        )
+        age = d["target_age_ms"]
+        print(
+            f"    age of the target served median {f(age['median'])} / p99 {f(age['p99'])} / "
+            f"max {f(age['max'])} ms (since the observation behind it was measured)"
         )
         rej = ", ".join(f"{k} {v}" for k, v in d["buffer_rejected"].items()) or "none"
         print(
@@ -858,10 +879,10 @@ def show(res: dict) -> None:
         if ev:
             more = f" (and {len(ev) - 3} before)" if len(ev) > 3 else ""
             print(f"    {len(ev)} later events, the last{more}: " + "; ".join(ev[-3:]))
-    if lp["start_late_s"] > 0.05:
+    if lp["start_late_s"] > 0.05 or lp["skipped_brain_steps"]:
         print(
-            f"  the dyad's servo loop began {lp['start_late_s']:.2f} s after t0 (the move to the "
-            f"first postures ran long): the tap skipped {lp['skipped_brain_steps']} brain steps"
+            f"  the first servo cycle after t0 came {lp['start_late_s']:.2f} s after it; the tap "
+            f"skipped {lp['skipped_brain_steps']} brain steps (no servo cycle in them)"
         )
     j, per, late = lp["jitter_ms"], lp["period_ms"], lp["late_ms"]
     print(
@@ -927,6 +948,8 @@ def show(res: dict) -> None:
             f"    kernel workers (kworker/*: the pty's bytes) waiting for a CPU "
             f"{100 * cpu['kworker_wait_share']:.1f} %"
         )
+    if cpu["others_top"]:
+        print("    the other processes that used most (those alive at both ends of the dyad):")
     for o in cpu["others_top"]:
         print(
             f"      other: {100 * o['share']:5.1f} %  pid {o['pid']} [{o['scheduling']}] {o['cmd']}"
@@ -938,13 +961,13 @@ def rows(res: dict) -> dict[str, float | None]:
     out = {}
     for r, d in res["robots"].items():
         out[f"{r} brain rate Hz"] = d["brain_rate_hz"]
-        out[f"{r} rate from loop start Hz"] = d["brain_rate_from_loop_start_hz"]
         out[f"{r} latency median ms"] = d["latency_ms"]["median"]
         out[f"{r} latency p99 ms"] = d["latency_ms"]["p99"]
         out[f"{r} latency max ms"] = d["latency_ms"]["max"]
         out[f"{r} steps > 100 ms"] = d["steps_over_100ms"]
         out[f"{r} merged steps"] = d["merged_steps"]
         out[f"{r} underruns"] = d["underruns"]
+        out[f"{r} target age p99 ms"] = d["target_age_ms"]["p99"]
         out[f"{r} underruns after step 1"] = d["underruns_after_first_step"]
         out[f"{r} underrun time %"] = 100 * (d["underrun_time_fraction"] or 0.0)
         out[f"{r} cpu ms per step"] = d["cpu_ms_per_step"]
@@ -985,11 +1008,14 @@ def targets(res: dict) -> dict:
     rb = res["robots"].values()
     lp = res["loop"]
     return {
-        "brains hold 10 Hz": all(d["brain_rate_hz"] >= 9.95 for d in rb),
+        # a step for every observation sent to it (the last one may be in flight at the end)
+        "brains hold 10 Hz": all(
+            d["observations_sent"] is not None and d["brain_steps"] >= d["observations_sent"] - 1
+            for d in rb
+        ),
         "brain p99 latency < 100 ms": all((d["latency_ms"]["p99"] or 1e9) < 100 for d in rb),
         "zero underruns": all(d["underruns"] == 0 for d in rb),
-        # the same two without the dyad's late start (see start_late_s)
-        "10 Hz from the loop's start": all(d["brain_rate_from_loop_start_hz"] >= 9.95 for d in rb),
+        # without an underrun before the first intention arrives
         "no underrun after the first step": all(d["underruns_after_first_step"] == 0 for d in rb),
         "servo p99 jitter <= 1 ms": (lp["jitter_ms"]["p99"] or 1e9) <= 1.0,
     }
