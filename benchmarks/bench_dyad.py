@@ -649,6 +649,11 @@ def cpu_per_step(proc: dict | None, steps: int) -> float | None:
     return proc["share"] * proc["seconds"] / steps * 1e3
 
 
+def link_of(summary: dict, observer: str, what):
+    links = (summary.get("observations") or {}).get("links") or {}
+    return next((what(v) for k, v in links.items() if k.endswith(f"->{observer}")), None)
+
+
 def dyad_rows(lg, t0: float) -> np.ndarray:
     """The servo cycles of the dyad proper: from t0 (brain step 0) on. The controller runs
     the whole dyad in one run(), the move to the first postures from its first cycle; the
@@ -713,14 +718,11 @@ def analyse(run: Path, raw: dict) -> dict:
         ws = s["worker_summary"] or {}
         robots[r] = {
             "brain_steps": steps,
-            "observations_sent": next(
-                (
-                    v["sent"]
-                    for k, v in ((summary["observations"] or {}).get("links") or {}).items()
-                    if k.endswith(f"->{r}")
-                ),
-                None,
-            ),  # fmt: skip
+            # the observations the controller took of its partner for it, and those it could
+            # not deliver (the worker's datagram queue full: net.unix.max_dgram_qlen, 10 by
+            # default, so a worker more than 10 steps behind loses the newest ones)
+            "observations_taken": link_of(summary, r, lambda v: v["sent"] + v["undelivered"]),
+            "observations_undelivered": link_of(summary, r, lambda v: v["undelivered"]),
             "brain_log_steps": int(len(consumed)),
             "brain_rate_hz": steps / dyad_s if dyad_s > 0 else 0.0,
             "latency_ms": ms(pcts(lat)),
@@ -859,6 +861,11 @@ def show(res: dict) -> None:
             f"    age of the target served median {f(age['median'])} / p99 {f(age['p99'])} / "
             f"max {f(age['max'])} ms (since the observation behind it was measured)"
         )
+        if d["observations_undelivered"]:
+            print(
+                f"    observations undelivered (the worker's queue full): "
+                f"{d['observations_undelivered']} of {d['observations_taken']}"
+            )
         rej = ", ".join(f"{k} {v}" for k, v in d["buffer_rejected"].items()) or "none"
         print(
             f"    worker CPU {f(d['cpu_ms_per_step'])} ms per step; warm-up {f(d['warm_s'])} s;"
@@ -966,6 +973,7 @@ def rows(res: dict) -> dict[str, float | None]:
         out[f"{r} latency max ms"] = d["latency_ms"]["max"]
         out[f"{r} steps > 100 ms"] = d["steps_over_100ms"]
         out[f"{r} merged steps"] = d["merged_steps"]
+        out[f"{r} obs undelivered"] = d["observations_undelivered"]
         out[f"{r} underruns"] = d["underruns"]
         out[f"{r} target age p99 ms"] = d["target_age_ms"]["p99"]
         out[f"{r} underruns after step 1"] = d["underruns_after_first_step"]
@@ -1008,9 +1016,9 @@ def targets(res: dict) -> dict:
     rb = res["robots"].values()
     lp = res["loop"]
     return {
-        # a step for every observation sent to it (the last one may be in flight at the end)
+        # a step for every observation taken for it (the last may be in flight at the end)
         "brains hold 10 Hz": all(
-            d["observations_sent"] is not None and d["brain_steps"] >= d["observations_sent"] - 1
+            d["observations_taken"] is not None and d["brain_steps"] >= d["observations_taken"] - 1
             for d in rb
         ),
         "brain p99 latency < 100 ms": all((d["latency_ms"]["p99"] or 1e9) < 100 for d in rb),
