@@ -8,7 +8,7 @@ The baseline's brain/ is exported with `git archive` into a temporary directory 
 to the package `brain_base` (its absolute imports rewritten), so both are importable at once;
 numba caches each by its own file path. Single calls alternate between the two sides (order
 swapped every pair); prints the median thread CPU time of a training epoch (paper network,
-20 x 400) and of a whole SlidingWindowInference.step (window 70 full, 200 iterations, H 10,
+20 x 400) in the float64 and in the float32 kernel mode, and of a whole SlidingWindowInference.step (window 70 full, 200 iterations, H 10,
 backend "fast") per side and the median of the per-pair ratios.
 """
 
@@ -60,6 +60,12 @@ def setup(pkg: str):
     X = torch.randn(20, 400, 10, generator=g, dtype=torch.float64) * 0.5
     eps = model_m.draw_eps(cfg, 20, 400, g, torch.float64)
     tr.epoch(X, eps)
+    # the float32 kernel mode (the chain kernels; sweeps' --precision float32)
+    m32 = model_m.PVRNN(cfg).double()
+    Am32, Al32 = model_m.init_A(cfg, 20, 400, torch.float64)
+    opt32 = torch.optim.Adam([*m32.parameters(), *Am32, *Al32], lr=1e-3)
+    tr32 = train_m.FastTrainer([m32], [Am32], [Al32], [opt32], 1e-3, precision="float32")
+    tr32.epoch(X, eps)
     torch.manual_seed(0)
     mi = model_m.PVRNN(cfg).double()
     mask = np.zeros(10, bool)
@@ -73,7 +79,12 @@ def setup(pkg: str):
     kernels = type(inf.backend).__module__
     if kernels.split(".")[0] != pkg:
         raise RuntimeError(f"{pkg}'s inference step runs {kernels}: not the side measured")
-    return (lambda: tr.epoch(X, eps)), (lambda: inf.step(rng.normal(size=10) * 0.3))
+    return ((lambda: tr.epoch(X, eps)), (lambda: tr32.epoch(X, eps)),
+            (lambda: inf.step(rng.normal(size=10) * 0.3)))
+
+
+# what is timed: the float64 and the float32 training epoch, the inference step
+KINDS = ("epoch", "epoch32", "step")
 
 
 def cpu_time(fn) -> float:
@@ -92,14 +103,14 @@ def main() -> int:
         export_baseline(args.rev, Path(tmp))
         sys.path.insert(0, tmp)
         sides = {"baseline": setup("brain_base"), "candidate": setup("brain")}
-        res = {(s, k): [] for s in sides for k in ("epoch", "step")}
+        res = {(s, k): [] for s in sides for k in KINDS}
         for r in range(args.pairs):  # alternate single calls: a load change hits both sides
-            for k, i in (("epoch", 0), ("step", 1)):
+            for i, k in enumerate(KINDS):
                 for s in sides if r % 2 == 0 else reversed(sides):
                     res[s, k].append(cpu_time(sides[s][i]))
-    for k in ("epoch", "step"):
+    for k in KINDS:
         b, c = np.array(res["baseline", k]), np.array(res["candidate", k])
-        print(f"{k:5s}: baseline {args.rev} median {np.median(b) * 1e3:6.2f} ms, candidate "
+        print(f"{k:7s}: baseline {args.rev} median {np.median(b) * 1e3:6.2f} ms, candidate "
               f"(working tree) {np.median(c) * 1e3:6.2f} ms; per-pair ratio baseline/candidate "
               f"median {np.median(b / c):.2f}x (quartiles {np.percentile(b / c, 25):.2f}-"
               f"{np.percentile(b / c, 75):.2f}, n={b.size})")  # fmt: skip

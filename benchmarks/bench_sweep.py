@@ -2,6 +2,7 @@
 
     python benchmarks/bench_sweep.py            # paper network, 20 x 400 synthetic sequences
     python benchmarks/bench_sweep.py --quick    # fewer epochs
+    python benchmarks/bench_sweep.py --precision float32   # the float32 kernel mode
 
 Network-epochs per second for the same networks and data:
   1. 16 sequential single-network FastTrainer.epoch() calls (one core, this process)
@@ -50,7 +51,7 @@ REPORTED = 5 * 3 * 2  # networks
 FULL = 5_001 * 3  # networks, per dataset
 
 
-def trainers(X, ws, batched: bool):
+def trainers(X, ws, batched: bool, precision: str):
     norm = Normaliser.fit(X)
     states = []
     for q, w in enumerate(ws):
@@ -65,14 +66,14 @@ def trainers(X, ws, batched: bool):
     out = []
     for g in groups:
         tr = FastTrainer([st[1] for st in g], [st[2] for st in g], [st[3] for st in g],
-                         [st[4] for st in g], 0.001)  # fmt: skip
+                         [st[4] for st in g], 0.001, precision)  # fmt: skip
         out.append((tr, [st[0] for st in g]))
     return out, torch.as_tensor(norm.normalise(X))
 
 
-def rate_direct(X, reps: int, batched: bool) -> float:
+def rate_direct(X, reps: int, batched: bool, precision: str) -> float:
     """Network-epochs/s of N networks: one batched call or N single calls per round."""
-    trs, Xn = trainers(X, WS[:N], batched)
+    trs, Xn = trainers(X, WS[:N], batched, precision)
     B, T = X.shape[:2]
     gen = torch.Generator().manual_seed(0)
     eps_all = [[draw_eps(c, B, T, gen, torch.float64) for c in cfgs] for _, cfgs in trs]
@@ -88,8 +89,11 @@ def rate_direct(X, reps: int, batched: bool) -> float:
     return N / float(np.median(rounds)), N / float(np.median(cpu))
 
 
+PRECISION = ["float64"]  # the kernel mode of every measurement (set from --precision)
+
+
 def spec_sweep(path: Path, out: Path, n: int, epochs: int):
-    return prepare(out, [path], WS[:n], [0], epochs, None, lr=0.001)
+    return prepare(out, [path], WS[:n], [0], epochs, None, lr=0.001, precision=PRECISION[0])
 
 
 def rate_task_inprocess(path: Path, tmp: Path, epochs: int) -> tuple[float, float]:
@@ -155,17 +159,21 @@ def hours(nets: int, rate: float, cores: float | None = None) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer epochs and repetitions")
+    ap.add_argument("--precision", choices=("float64", "float32"), default="float64",
+                    help="kernel mode of the trainer and the sweep (default float64)")
     args = ap.parse_args()
+    PRECISION[0] = args.precision
     torch.set_num_threads(1)
     reps, epochs = (3, 6) if args.quick else (7, 16)
     X, _, _ = make_pfsm_dataset(n_seq=20, n_primitives=10, p_b=0.5, seed=0, steps=40)
-    print(f"paper network, {X.shape[0]} x {X.shape[1]} steps, float64, {os.cpu_count()} CPUs")
+    print(f"paper network, {X.shape[0]} x {X.shape[1]} steps, {args.precision} kernels, "
+          f"{os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as d:
         tmp = Path(d)
         path = tmp / "seqs.npz"
         save_sequences(path, X, {})
-        seq, seq_cpu = rate_direct(X, reps, batched=False)
-        bat, bat_cpu = rate_direct(X, reps, batched=True)
+        seq, seq_cpu = rate_direct(X, reps, False, args.precision)
+        bat, bat_cpu = rate_direct(X, reps, True, args.precision)
         print(f"1. 16 sequential single-network epoch() calls: {seq:7.1f} network-epochs/s"
               f"  (per CPU-second {seq_cpu:.1f})")  # fmt: skip
         print(f"2. one batched epoch() call of 16:             {bat:7.1f} network-epochs/s"

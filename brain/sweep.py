@@ -661,12 +661,11 @@ for precision in ("float64", "float32"):
 
 
 def warm_kernel_cache(timeout_s: float = 900.0) -> None:
-    """Compile the fast training kernels into numba's on-disk cache in a child process, so
-    that every process of the sweep (this one, each Ray worker, a retried task) then loads
-    the same cached machine code. Why: kernels compiled in a process compute other last bits
-    than the same kernels loaded from the cache, so a network whose first run compiled them
-    and whose retry loaded them would not resume bit-exactly. A warm cache costs one child
-    start; a cold one the compile it would have cost anyway."""
+    """Compile the fast training kernels into numba's on-disk cache in a child process, once,
+    before the workers start: otherwise each Ray worker of a cold cache (the first sweep after
+    the kernels' sources changed) compiles them itself, all at once. Every process then loads
+    the same cached machine code (compiled and cached kernels compute bit for bit alike:
+    tests/brain/test_sweep.py). A warm cache costs one child start."""
     import subprocess
     import sys
 

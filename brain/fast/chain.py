@@ -40,6 +40,19 @@ from brain.fast.layout import G_DTOT, G_NX, G_ZTOT, PAD
 from brain.fast.vmath import gexp, gtanh, gtanh1, int_view
 
 
+@njit(**_JIT, inline="always")
+def _dot16(x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, xa, xb, xc, xd, xe, xf, m, j):
+    """sum_i x_i m[i, j] over a pass's 16 rows of m, as a balanced tree (four chains of
+    four products: the order the passes' sums are defined in)."""
+    return (
+        ((x0 * m[0, j] + x1 * m[1, j]) + (x2 * m[2, j] + x3 * m[3, j]))
+        + ((x4 * m[4, j] + x5 * m[5, j]) + (x6 * m[6, j] + x7 * m[7, j]))
+    ) + (
+        ((x8 * m[8, j] + x9 * m[9, j]) + (xa * m[10, j] + xb * m[11, j]))
+        + ((xc * m[12, j] + xd * m[13, j]) + (xe * m[14, j] + xf * m[15, j]))
+    )
+
+
 @njit(**_JIT)
 def chain_dims(glob):
     """(Dv, Kc, Rp): units D rounded up to 8 (so the per-unit loops have no scalar
@@ -102,7 +115,7 @@ def chain_forward(Mc, McT, c, glob, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
     B, T, Z = A_mu.shape[0], A_mu.shape[1], A_mu.shape[2]
     D, nx = glob[G_DTOT], glob[G_NX]
     Dv, Kc, Rp = chain_dims(glob)
-    kc = (Dv + Z + 1 + 7) // 8 * 8  # <= Kc; S's columns beyond Dv + Z + 1 are 0
+    kc = (Dv + Z + 1 + 15) // 16 * 16  # = Kc; S's columns beyond Dv + Z + 1 are 0
     ro = Dv + 2 * Z
     n = B * T * Z
     zero, one, two = c.dtype.type(0.0), c.dtype.type(1.0), c.dtype.type(2.0)
@@ -131,33 +144,31 @@ def chain_forward(Mc, McT, c, glob, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
         for i in range(D):
             S[0, b, i] = d_init[b, i]
             h[b, i] = h_init[b, i]
-    # the recurrence: one matvec, the leaky update and tanh per step. The matvec runs 8
-    # columns per pass (8 FMAs per load/store of y) and alternates passes between two
-    # accumulators: each row's sum is then two dependency chains of half the length (LLVM
-    # chains a pass's FMAs through y, and one chain of all passes was the step's bound).
+    # the recurrence: one matvec, the leaky update and tanh per step. The matvec runs 16
+    # columns per pass (16 FMAs per load/store of y; 8 per pass measured 1.10x slower at
+    # B = 1) and alternates passes between two accumulators: each row's sum is then two
+    # dependency chains of half the length (LLVM chains a pass's FMAs through y, and one
+    # chain of all passes was the step's bound).
     for s in range(T + 1):
         Ss, Ys = S[s], Y[s]
-        for k in range(0, kc, 8):
-            m0, m1, m2, m3 = McT[k], McT[k + 1], McT[k + 2], McT[k + 3]
-            m4, m5, m6, m7 = McT[k + 4], McT[k + 5], McT[k + 6], McT[k + 7]
-            dst = Ys if (k // 8) % 2 == 0 else acc_y
+        for k in range(0, kc, 16):
+            m = McT[k : k + 16]
+            dst = Ys if (k // 16) % 2 == 0 else acc_y
             for b in range(B):
                 yb, sb = dst[b], Ss[b]
                 x0, x1, x2, x3 = sb[k], sb[k + 1], sb[k + 2], sb[k + 3]
                 x4, x5, x6, x7 = sb[k + 4], sb[k + 5], sb[k + 6], sb[k + 7]
-                if k < 16:  # each accumulator's first pass stores (no zeroing)
+                x8, x9, xa, xb = sb[k + 8], sb[k + 9], sb[k + 10], sb[k + 11]
+                xc, xd, xe, xf = sb[k + 12], sb[k + 13], sb[k + 14], sb[k + 15]
+                if k < 32:  # each accumulator's first pass stores (no zeroing)
                     for r in range(Rp):
-                        yb[r] = (
-                            (x0 * m0[r] + x1 * m1[r]) + (x2 * m2[r] + x3 * m3[r])
-                            + (x4 * m4[r] + x5 * m5[r]) + (x6 * m6[r] + x7 * m7[r])
-                        )  # fmt: skip
+                        yb[r] = _dot16(x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, xa, xb, xc,
+                                       xd, xe, xf, m, r)  # fmt: skip
                     continue
                 for r in range(Rp):
-                    yb[r] += (
-                        (x0 * m0[r] + x1 * m1[r]) + (x2 * m2[r] + x3 * m3[r])
-                        + (x4 * m4[r] + x5 * m5[r]) + (x6 * m6[r] + x7 * m7[r])
-                    )  # fmt: skip
-        if kc > 8:
+                    yb[r] += _dot16(x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, xa, xb, xc, xd,
+                                    xe, xf, m, r)  # fmt: skip
+        if kc > 16:
             for b in range(B):
                 yb, ab = Ys[b], acc_y[b]
                 for r in range(Rp):
@@ -185,6 +196,10 @@ def chain_forward(Mc, McT, c, glob, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
                 TZ3[b, t, q] = -two * lp
     gtanh(MP, n, MP, vt, vi, vf)
     gexp(tmpz, n, RHO, vi, vf)
+    # The two sums below have fixed orders (the kernels compile without `reassoc`: see
+    # kernels._JIT): the KL per latent over (b, t), and the reconstruction error in four
+    # partial sums over steps t mod 4, then added in order (one chain through all B T n_x
+    # terms was ~1 us of a window pass).
     for b in range(B):
         for t in range(T):
             kt = kw_first if t == 0 else kw
@@ -192,13 +207,25 @@ def chain_forward(Mc, McT, c, glob, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
                 sq, dif, rho = SQ3[b, t, q], MQ3[b, t, q] - MP3[b, t, q], RHO3[b, t, q]
                 klv = Yls[t, b, q] - A_ls[b, t, q] + half * (sq * sq + dif * dif) * rho - half
                 klq[q] += kt[q] * klv
-    rec = zero
+    r0 = r1 = r2 = r3 = zero
     for b in range(B):
-        for t in range(T):
+        t = 0
+        while t + 4 <= T:
             for k in range(nx):
-                e = Yout[t + 1, b, k] - X_tgt[b, t, k]
-                rec += rec_w[b, t, k] * e * e
-    return rec
+                e0 = Yout[t + 1, b, k] - X_tgt[b, t, k]
+                e1 = Yout[t + 2, b, k] - X_tgt[b, t + 1, k]
+                e2 = Yout[t + 3, b, k] - X_tgt[b, t + 2, k]
+                e3 = Yout[t + 4, b, k] - X_tgt[b, t + 3, k]
+                r0 += rec_w[b, t, k] * e0 * e0
+                r1 += rec_w[b, t + 1, k] * e1 * e1
+                r2 += rec_w[b, t + 2, k] * e2 * e2
+                r3 += rec_w[b, t + 3, k] * e3 * e3
+            t += 4
+        for tt in range(t, T):
+            for k in range(nx):
+                e = Yout[tt + 1, b, k] - X_tgt[b, tt, k]
+                r0 += rec_w[b, tt, k] * e * e
+    return (r0 + r1) + (r2 + r3)
 
 
 @njit(**_JIT)
@@ -212,7 +239,7 @@ def chain_backward(Mc, glob, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, r
     nx = glob[G_NX]
     Dv, Kc, Rp = chain_dims(glob)
     ro = Dv + 2 * Z
-    rq = (ro + nx + 7) // 8 * 8
+    rq = (ro + nx + 15) // 16 * 16  # = Rp
     zero, one, two = Mc.dtype.type(0.0), Mc.dtype.type(1.0), Mc.dtype.type(2.0)
     # (B, T, Z) views and column slices indexed by the loop variables: see chain_forward
     MQ3, SQ3, MP3 = lat[0].reshape(B, T, Z), lat[1].reshape(B, T, Z), lat[2].reshape(B, T, Z)
@@ -238,28 +265,25 @@ def chain_backward(Mc, glob, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, r
     carry[:] = zero
     for s in range(T, -1, -1):
         Gs, Ss = G[s], S[s]
-        for r in range(0, rq, 8):  # 8 rows per pass, two accumulators, as forward's columns
-            m0, m1, m2, m3 = Mc[r], Mc[r + 1], Mc[r + 2], Mc[r + 3]
-            m4, m5, m6, m7 = Mc[r + 4], Mc[r + 5], Mc[r + 6], Mc[r + 7]
-            dst = acc_g[(r // 8) % 2]
+        for r in range(0, rq, 16):  # 16 rows per pass, two accumulators, as forward's columns
+            m = Mc[r : r + 16]
+            dst = acc_g[(r // 16) % 2]
             for b in range(B):
                 gr = Gs[b]
                 g0, g1, g2, g3 = gr[r], gr[r + 1], gr[r + 2], gr[r + 3]
                 g4, g5, g6, g7 = gr[r + 4], gr[r + 5], gr[r + 6], gr[r + 7]
+                g8, g9, ga, gb_ = gr[r + 8], gr[r + 9], gr[r + 10], gr[r + 11]
+                gc, gd, ge, gf = gr[r + 12], gr[r + 13], gr[r + 14], gr[r + 15]
                 gb = dst[b]
-                if r < 16:
+                if r < 32:
                     for k in range(Kc):
-                        gb[k] = (
-                            (g0 * m0[k] + g1 * m1[k]) + (g2 * m2[k] + g3 * m3[k])
-                            + (g4 * m4[k] + g5 * m5[k]) + (g6 * m6[k] + g7 * m7[k])
-                        )  # fmt: skip
+                        gb[k] = _dot16(g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, ga, gb_, gc,
+                                       gd, ge, gf, m, k)  # fmt: skip
                     continue
                 for k in range(Kc):
-                    gb[k] += (
-                        (g0 * m0[k] + g1 * m1[k]) + (g2 * m2[k] + g3 * m3[k])
-                        + (g4 * m4[k] + g5 * m5[k]) + (g6 * m6[k] + g7 * m7[k])
-                    )  # fmt: skip
-        if rq > 8:
+                    gb[k] += _dot16(g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, ga, gb_, gc, gd,
+                                    ge, gf, m, k)  # fmt: skip
+        if rq > 16:
             for b in range(B):
                 gb, ab = gS[b], acc_g[1, b]
                 for k in range(Kc):

@@ -52,9 +52,15 @@ from brain.fast.layout import (
     L_Z,
     L_ZOFF,
 )
-from brain.fast.vmath import vexp, vtanh
+from brain.fast.vmath import _FLAGS, vexp, vtanh
 
-_JIT = {"cache": True, "fastmath": True, "nogil": True, "error_model": "numpy"}
+# Fast-math without `reassoc` (vmath's flags): with it LLVM may reorder a sum differently
+# in different compilation contexts, and did: a kernel compiled in a process calls its
+# callees' own compiled code, the same kernel loaded from numba's cache carries callees
+# compiled into it, and the two computed other last bits (a resumed training run was then
+# not bit-exact; tests/brain/test_sweep.py). The hot loops are vector loops over outputs
+# (axpys) and explicit sum trees, which need no reassociation to vectorise.
+_JIT = {"cache": True, "fastmath": _FLAGS, "nogil": True, "error_model": "numpy"}
 
 
 @njit(**_JIT)

@@ -365,11 +365,8 @@ def test_a_worker_killed_mid_task_is_retried_and_resumes_from_its_checkpoint(lon
     starts = sorted((ck["sweep"]["starts"] for ck in got.values()), key=len)
     assert len(starts[0]) == 1 and len(starts[1]) == 2, starts
     assert starts[1][0] == 0 and starts[1][1] >= 200 and starts[1][1] % 200 == 0, starts
-    # the restarted network equals its uninterrupted run. That run goes in a fresh process,
-    # as the sweep's workers do: it loads the kernels from the cache warm_kernel_cache()
-    # filled, whereas this process may have compiled its own copies in an earlier test, and
-    # numba's freshly compiled and cached code differ in the last bits
-    # (test_kernels_compiled_fresh_and_loaded_from_the_cache_train_bit_for_bit).
+    # the restarted network equals its uninterrupted run, trained in a fresh process as the
+    # sweep's workers train
     (key,) = [k for k, ck in got.items() if len(ck["sweep"]["starts"]) == 2]
     ref = _long_sweep(long_files, tmp_path / "ref", epochs)
     (specs,) = plan_tasks(ref, ref.networks, 16, 1)
@@ -552,35 +549,46 @@ def test_a_local_ray_that_fails_to_start_is_a_clear_error_and_leaves_nothing(
 
 
 _TRAIN_ONCE = """
-import sys, torch
+import sys, numpy as np, torch
 from brain.data import load_sequences
+from brain.inference import SlidingWindowInference
 from brain.model import LayerConfig, PVRNNConfig
 from brain.train import train, with_meta_prior
 X, _ = load_sequences(sys.argv[1])
 table = (LayerConfig(8, 2, 2.0, 1.0), LayerConfig(4, 1, 4.0, 10.0))
 cfg = with_meta_prior(PVRNNConfig(layers=table, n_x=X.shape[-1]), 0.1)
-t = train(cfg, X, seed=0, epochs=50, lr=0.01, dtype=torch.float64, progress=False,
-          backend="fast")
-torch.save(t.checkpoint["model"], sys.argv[2])
+out = {}
+for precision in ("float64", "float32"):
+    t = train(cfg, X, seed=0, epochs=50, lr=0.01, dtype=torch.float64, progress=False,
+              backend="fast", precision=precision)
+    out.update({f"{precision}.{k}": v for k, v in t.checkpoint["model"].items()})
+# and the window kernels of live inference (float32 iterations, float64 passes)
+inf = SlidingWindowInference(t.model, window=8, iterations=20, horizon=3, backend="fast",
+                             seed=0)
+for x in X[0, :12]:
+    r = inf.step(np.asarray(x))
+out["inference.mu_q"] = torch.from_numpy(np.concatenate(r.mu_q, axis=-1))
+out["inference.prediction"] = torch.from_numpy(r.prediction)
+torch.save(out, sys.argv[2])
 """
 
 
-@pytest.mark.xfail(strict=True, reason="brain/fast: kernels compiled in this process compute "
-                   "other last bits than the same kernels loaded from numba's cache, so a "
-                   "network resumed in another process (a retried Ray task) is not bit-exact "
-                   "when its first process compiled them")  # fmt: skip
-def test_kernels_compiled_fresh_and_loaded_from_the_cache_train_bit_for_bit(long_files, tmp_path):
-    """The cause of the kill test's occasional mismatch: its reference ran in the test process,
-    which compiled the kernels (a cold cache after a source change), its Ray workers loaded
-    them from the cache. Two processes on one empty cache directory: the first compiles, the
-    second loads; both train the same network."""
+def test_kernels_compiled_fresh_and_loaded_from_the_cache_compute_bit_for_bit(long_files,
+                                                                              tmp_path):
+    """A network resumed in another process (a retried Ray task, a resumed training run)
+    continues bit-exactly only if that process's kernels compute what the first one's did.
+    Two processes on one empty cache directory: the first compiles the kernels, the second
+    loads them from the cache; both train the same network in both kernel modes and run the
+    same inference steps. (They differed in the last bits while the kernels compiled with
+    the `reassoc` fast-math flag: see brain/fast/kernels.py.)"""
     env = {**os.environ, "PYTHONPATH": str(REPO), "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
-    weights = []
+    results = []
     for run in ("compiled", "cached"):
         out = tmp_path / f"{run}.pt"
         subprocess.run([sys.executable, "-c", _TRAIN_ONCE, str(long_files), str(out)], env=env,
                        check=True, timeout=600)  # fmt: skip
-        weights.append(torch.load(out))
-    a, b = weights
+        results.append(torch.load(out))
+    a, b = results
+    assert a.keys() == b.keys() and len(a) > 4
     for k in a:
         assert torch.equal(a[k], b[k]), k
