@@ -8,8 +8,9 @@ The baseline's brain/ is exported with `git archive` into a temporary directory 
 to the package `brain_base` (its absolute imports rewritten), so both are importable at once;
 numba caches each by its own file path. Single calls alternate between the two sides (order
 swapped every pair); prints the median thread CPU time of a training epoch (paper network,
-20 x 400) in the float64 and in the float32 kernel mode, and of a whole SlidingWindowInference.step (window 70 full, 200 iterations, H 10,
-backend "fast") per side and the median of the per-pair ratios.
+20 x 400) in the float64 and in the float32 kernel mode, and of a whole
+SlidingWindowInference.step (window 70 full, 200 iterations, H 10, backend "fast") per side
+and the median of the per-pair ratios.
 """
 
 from __future__ import annotations
@@ -79,8 +80,11 @@ def setup(pkg: str):
     kernels = type(inf.backend).__module__
     if kernels.split(".")[0] != pkg:
         raise RuntimeError(f"{pkg}'s inference step runs {kernels}: not the side measured")
-    return ((lambda: tr.epoch(X, eps)), (lambda: tr32.epoch(X, eps)),
-            (lambda: inf.step(rng.normal(size=10) * 0.3)))
+    return (
+        (lambda: tr.epoch(X, eps)),
+        (lambda: tr32.epoch(X, eps)),
+        (lambda: inf.step(rng.normal(size=10) * 0.3)),
+    )
 
 
 # what is timed: the float64 and the float32 training epoch, the inference step

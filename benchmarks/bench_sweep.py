@@ -159,15 +159,21 @@ def hours(nets: int, rate: float, cores: float | None = None) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer epochs and repetitions")
-    ap.add_argument("--precision", choices=("float64", "float32"), default="float64",
-                    help="kernel mode of the trainer and the sweep (default float64)")
+    ap.add_argument(
+        "--precision",
+        choices=("float64", "float32"),
+        default="float64",
+        help="kernel mode of the trainer and the sweep (default float64)",
+    )
     args = ap.parse_args()
     PRECISION[0] = args.precision
     torch.set_num_threads(1)
     reps, epochs = (3, 6) if args.quick else (7, 16)
     X, _, _ = make_pfsm_dataset(n_seq=20, n_primitives=10, p_b=0.5, seed=0, steps=40)
-    print(f"paper network, {X.shape[0]} x {X.shape[1]} steps, {args.precision} kernels, "
-          f"{os.cpu_count()} CPUs")
+    print(
+        f"paper network, {X.shape[0]} x {X.shape[1]} steps, {args.precision} kernels, "
+        f"{os.cpu_count()} CPUs"
+    )
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as d:
         tmp = Path(d)
         path = tmp / "seqs.npz"

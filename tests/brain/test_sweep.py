@@ -573,8 +573,7 @@ torch.save(out, sys.argv[2])
 """
 
 
-def test_kernels_compiled_fresh_and_loaded_from_the_cache_compute_bit_for_bit(long_files,
-                                                                              tmp_path):
+def test_kernels_compiled_fresh_and_loaded_from_the_cache_compute_bit_for_bit(long_files, tmp_path):
     """A network resumed in another process (a retried Ray task, a resumed training run)
     continues bit-exactly only if that process's kernels compute what the first one's did.
     Two processes on one empty cache directory: the first compiles the kernels, the second
