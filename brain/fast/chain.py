@@ -115,7 +115,7 @@ def chain_forward(Mc, McT, c, glob, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
     B, T, Z = A_mu.shape[0], A_mu.shape[1], A_mu.shape[2]
     D, nx = glob[G_DTOT], glob[G_NX]
     Dv, Kc, Rp = chain_dims(glob)
-    kc = (Dv + Z + 1 + 15) // 16 * 16  # = Kc; S's columns beyond Dv + Z + 1 are 0
+    kc = (Dv + Z + 1 + 15) // 16 * 16  # = Kc (PAD 16); S's columns past Dv + Z + 1 are 0
     ro = Dv + 2 * Z
     n = B * T * Z
     zero, one, two = c.dtype.type(0.0), c.dtype.type(1.0), c.dtype.type(2.0)
@@ -145,10 +145,10 @@ def chain_forward(Mc, McT, c, glob, tiu, kw_first, kw, prior_first, A_mu, A_ls, 
             S[0, b, i] = d_init[b, i]
             h[b, i] = h_init[b, i]
     # the recurrence: one matvec, the leaky update and tanh per step. The matvec runs 16
-    # columns per pass (16 FMAs per load/store of y; 8 per pass measured 1.10x slower at
-    # B = 1) and alternates passes between two accumulators: each row's sum is then two
-    # dependency chains of half the length (LLVM chains a pass's FMAs through y, and one
-    # chain of all passes was the step's bound).
+    # columns per pass (16 FMAs per load/store of y; with 8 per pass a window's forward
+    # pass at B = 1 took 38.6 us against 32.4) and alternates passes between two
+    # accumulators: each row's sum is then two dependency chains of half the length (LLVM
+    # chains a pass's FMAs through y, and one chain of all passes was the step's bound).
     for s in range(T + 1):
         Ss, Ys = S[s], Y[s]
         for k in range(0, kc, 16):
@@ -239,7 +239,7 @@ def chain_backward(Mc, glob, tiu, kw_first, kw, prior_first, A_mu, eps, X_tgt, r
     nx = glob[G_NX]
     Dv, Kc, Rp = chain_dims(glob)
     ro = Dv + 2 * Z
-    rq = (ro + nx + 15) // 16 * 16  # = Rp
+    rq = (ro + nx + 15) // 16 * 16  # = Rp (PAD 16)
     zero, one, two = Mc.dtype.type(0.0), Mc.dtype.type(1.0), Mc.dtype.type(2.0)
     # (B, T, Z) views and column slices indexed by the loop variables: see chain_forward
     MQ3, SQ3, MP3 = lat[0].reshape(B, T, Z), lat[1].reshape(B, T, Z), lat[2].reshape(B, T, Z)
